@@ -112,23 +112,27 @@ class OcamCamera:
         rays = torch.where(valid[..., None], rays, torch.full_like(rays, float("nan")))
         return rays, valid
 
-    def ray_to_pixel(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def ray_to_pixel(self, points: torch.Tensor, refine: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """Project camera-frame points (or rays) to pixels.
 
         Args:
             points: [..., 3] points or directions in the camera frame (any scale).
+            refine: polish ``inv_poly``'s radius with Newton steps on the direct polynomial, so that this is the
+                exact inverse of :meth:`pixel_to_ray`. The two polynomials of a calibration are separate fits and
+                disagree by up to a few pixels (about 2 px on the itbt rig, 0.005 px on the urban rig); ``False``
+                is the official ``world2cam`` (``inv_poly`` alone), which the sweep grids use.
 
         Returns:
             pixels: [..., 2] float64 ``(col, row)``; NaN where the point lies outside the FoV.
             valid: [...] bool, True where the angle from the optical axis is at most ``max_fov_deg / 2``.
         """
         p = points.to(torch.float64)
-        col, row, valid = self.project_xyz(p[..., 0], p[..., 1], p[..., 2])
+        col, row, valid = self.project_xyz(p[..., 0], p[..., 1], p[..., 2], refine=refine)
         pixels = torch.stack((col, row), dim=-1).masked_fill_(~valid[..., None], float("nan"))
         return pixels, valid
 
     def project_xyz(
-        self, x: torch.Tensor, y: torch.Tensor, z: torch.Tensor
+        self, x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, refine: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """:meth:`ray_to_pixel` on separate float64 coordinate tensors, without the NaN fill (the hot path).
 
@@ -139,13 +143,28 @@ class OcamCamera:
         norm = torch.sqrt(x * x + y * y).add_(_EPS)
         theta = torch.atan2(-z, norm)  # angle from the image plane
         valid = theta <= self.max_theta - math.pi / 2
-        scale = polyval_ascending(torch.tensor(self.inv_poly, dtype=torch.float64), theta).div_(norm)
+        rho = polyval_ascending(torch.tensor(self.inv_poly, dtype=torch.float64), theta)
+        if refine and len(self.poly) > 1:
+            rho = self._refine_rho(rho, norm, z)
+        scale = rho.div_(norm)
         row_n = y * scale
         col_n = scale.mul_(x)
         c, d, e = self.affine
         row = row_n * c + col_n * d + self.center[0]
         col = row_n.mul_(e).add_(col_n).add_(self.center[1])
         return col, row, valid
+
+    def _refine_rho(self, rho: torch.Tensor, norm: torch.Tensor, z: torch.Tensor, steps: int = 4) -> torch.Tensor:
+        """Newton's method on ``rho*cos(a) + poly(rho)*sin(a) = 0`` (a = angle from the axis), from ``rho``."""
+        length = torch.sqrt(norm * norm + z * z)
+        cos_a, sin_a = z / length, norm / length
+        poly = torch.tensor(self.poly, dtype=torch.float64)
+        dpoly = poly[1:] * torch.arange(1, len(poly), dtype=torch.float64)
+        for _ in range(steps):
+            g = rho * cos_a + polyval_ascending(poly, rho) * sin_a
+            dg = cos_a + polyval_ascending(dpoly, rho) * sin_a
+            rho = rho - g / dg
+        return rho
 
     def fov_mask(self) -> torch.Tensor:
         """[H, W] bool: True where a pixel's ray lies inside the FoV (the complement of the invalid mask)."""
