@@ -96,7 +96,7 @@ def read_invdepth(path: str | Path) -> np.ndarray:
 
 def invdepth_thumbnail(invdepth: np.ndarray, max_invdepth: float) -> np.ndarray:
     """[H/2, W/2, 3] uint8 RGB colour-mapped preview of an inverse-depth map (near = bright)."""
-    scaled = np.clip(np.nan_to_num(invdepth) / max(max_invdepth, 1e-12), 0.0, 1.0)
+    scaled = np.clip(np.nan_to_num(invdepth, nan=0.0, posinf=0.0, neginf=0.0) / max(max_invdepth, 1e-12), 0.0, 1.0)
     grey = (scaled * 255.0 + 0.5).astype(np.uint8)
     colour = cv2.cvtColor(cv2.applyColorMap(grey, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
     h, w = invdepth.shape
