@@ -35,7 +35,7 @@ def sample_depth_linear(volume: Tensor, index: Tensor, zero_beyond_last_plane: b
         [B, C, h, w] sampled features.
     """
     b, c, h, w, n = volume.shape
-    idx = index.clamp(0, n - 1)
+    idx = torch.nan_to_num(index, nan=0.0).clamp(0, n - 1)  # NaN would become an out-of-range gather index
     if n == 1:
         out = volume[..., 0]
         return out * (index < 0).to(out.dtype) if zero_beyond_last_plane else out

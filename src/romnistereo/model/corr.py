@@ -51,7 +51,8 @@ class CorrPyramid:
             ``grid_sample`` with ``align_corners=True`` and zero padding in the official code).
         """
         r = self.radius
-        pos = index[:, 0, :, :, None]  # [B, h, w, 1]
+        # A NaN estimate (diverged training) reads zeros instead of an out-of-range gather; the loss check names it.
+        pos = torch.nan_to_num(index[:, 0, :, :, None], nan=-1e4, posinf=1e4, neginf=-1e4)  # [B, h, w, 1]
         offsets = torch.arange(-r, r + 2, device=index.device, dtype=index.dtype)  # 2r+2 integer taps
         samples = []
         for level, corr in enumerate(self.pyramid):

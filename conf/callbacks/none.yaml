@@ -1,0 +1,2 @@
+# No callbacks (the trainer still checkpoints nothing; for quick experiments and tests).
+{}

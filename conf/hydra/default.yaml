@@ -1,0 +1,13 @@
+# One folder per run; a resumed run (resume=...) continues in its own folder and keeps the first config.
+run:
+  dir: ${romni_run_dir:${resume},${paths.runs_dir}/${task_name}/${now:%Y-%m-%d_%H-%M-%S}_${romni_uid:}}
+sweep:
+  dir: ${paths.runs_dir}/${task_name}/multirun/${now:%Y-%m-%d_%H-%M-%S}
+  subdir: ${hydra.job.num}
+output_subdir: ${romni_hydra_subdir:${resume}}
+job:
+  chdir: false
+job_logging:
+  handlers:
+    file:
+      filename: ${hydra.runtime.output_dir}/${hydra.job.name}.log

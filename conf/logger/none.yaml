@@ -1,0 +1,2 @@
+# No logger (metrics still go to metrics.json and the console).
+{}

@@ -1,0 +1,10 @@
+# Optimisation and loop settings of romnistereo.training.RomniStereoModule (paper / official recipe).
+lr: 5.0e-4
+weight_decay: 1.0e-5
+eps: 1.0e-8
+pct_start: 0.01          # one-cycle warm-up fraction, linear anneal, no momentum cycling
+loss_gamma: 0.9
+train_iters: ${model.iters}
+eval_iters: ${model.iters}
+nonfinite_loss: raise    # raise | skip
+freeze_bn: false

@@ -1,0 +1,13 @@
+# Multi-GPU / multi-node data parallel. Multi-node: set num_nodes and launch one process per node
+# (torchrun, SLURM srun, or the submitit launcher: hydra/launcher=submitit_slurm, see README).
+defaults:
+  - default
+accelerator: gpu
+devices: -1
+num_nodes: 1
+strategy:
+  _target_: lightning.pytorch.strategies.DDPStrategy
+  process_group_backend: nccl
+  find_unused_parameters: false
+sync_batchnorm: true
+use_distributed_sampler: false  # the DataModule shards (no padded eval batches)

@@ -1,0 +1,201 @@
+"""The LightningModule that trains, validates, tests and predicts with RomniStereo."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import lightning as L
+import torch
+from hydra.utils import instantiate
+from lightning.pytorch.utilities import rank_zero_warn
+from omegaconf import DictConfig, OmegaConf
+from torch import Tensor, nn
+
+from romnistereo.metrics import OmniMVSMetrics
+from romnistereo.model.loss import sequence_loss
+
+METRIC_NAMES = (">1", ">3", ">5", "MAE", "RMS")
+
+
+class NonFiniteLossError(FloatingPointError):
+    """A training loss that is NaN or inf; the message names the step and the frames."""
+
+
+class RomniStereoModule(L.LightningModule):
+    """Hosts a :class:`romnistereo.model.RomniStereo` built from its Hydra config.
+
+    The network config is kept in the checkpoint's hyper-parameters, so ``load_from_checkpoint`` (and
+    ``romni-eval``) rebuild the same architecture without the original config files.
+
+    The sweep grids are not parameters: they come from the DataModule (one set per calibration, keyed by dataset
+    name, see ``sweep_grids()``) and are moved to the module's device on first use.
+
+    Args:
+        net: the network's config (``cfg.model``), instantiated here.
+        lr, weight_decay, eps: AdamW settings (paper: 5e-4, 1e-5, 1e-8).
+        pct_start: one-cycle warm-up fraction (1 %, linear anneal, no momentum cycling, as the official code).
+        loss_gamma: sequence-loss decay (0.9).
+        train_iters, eval_iters: recurrent iterations in training and in validation/test/predict (12, 12).
+        nonfinite_loss: 'raise' stops the run naming the step and frames; 'skip' drops that step's update.
+        freeze_bn: keep BatchNorm statistics fixed (the official ``--fix_bn``).
+        data_spec: what the network was trained on (``equirect_size``, ``num_invdepth``, ``phi_deg``,
+            ``use_rgb``), kept in the checkpoint so that evaluation and prediction default to it.
+    """
+
+    def __init__(
+        self,
+        net: Mapping[str, Any] | DictConfig,
+        lr: float = 5e-4,
+        weight_decay: float = 1e-5,
+        eps: float = 1e-8,
+        pct_start: float = 0.01,
+        loss_gamma: float = 0.9,
+        train_iters: int = 12,
+        eval_iters: int = 12,
+        nonfinite_loss: str = "raise",
+        freeze_bn: bool = False,
+        data_spec: Mapping[str, Any] | None = None,
+    ) -> None:
+        super().__init__()
+        if nonfinite_loss not in ("raise", "skip"):
+            raise ValueError(f"nonfinite_loss must be 'raise' or 'skip', got {nonfinite_loss!r}")
+        net_cfg = OmegaConf.to_container(net, resolve=True) if isinstance(net, DictConfig) else dict(net)
+        self.save_hyperparameters({"net": net_cfg, "lr": lr, "weight_decay": weight_decay, "eps": eps,
+                                   "pct_start": pct_start, "loss_gamma": loss_gamma, "train_iters": train_iters,
+                                   "eval_iters": eval_iters, "nonfinite_loss": nonfinite_loss, "freeze_bn": freeze_bn,
+                                   "data_spec": dict(data_spec or {})})
+        self.net: nn.Module = instantiate(net_cfg)
+        self.num_invdepth = int(self.net.num_invdepth)
+        self._grids: dict[str, Tensor] = {}
+        self.val_metrics = nn.ModuleDict()
+        self.test_metrics = nn.ModuleDict()
+        self.val_names: list[str] = []
+        self.test_names: list[str] = []
+
+    # -- grids and data wiring -------------------------------------------------------------------------------
+
+    def set_sweep_grids(self, grids: Mapping[str, Tensor]) -> None:
+        """Register the sweep grids [4, h, w, n, 2] of each dataset (by name)."""
+        self._grids = dict(grids)
+
+    def grids_for(self, name: str) -> Tensor:
+        if name not in self._grids:
+            raise KeyError(f"no sweep grids for dataset {name!r}; known: {sorted(self._grids)}")
+        grids = self._grids[name]
+        if grids.device != self.device:
+            grids = grids.to(self.device)
+            self._grids[name] = grids
+        return grids
+
+    def setup(self, stage: str) -> None:
+        dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        if dm is None:
+            return
+        self.set_sweep_grids(dm.sweep_grids())
+        self.val_names = list(dm.val_names)
+        self.test_names = list(dm.test_names)
+        for names, store in ((self.val_names, self.val_metrics), (self.test_names, self.test_metrics)):
+            for name in names:
+                if name not in store:
+                    store[name] = OmniMVSMetrics(self.num_invdepth)
+
+    def on_train_epoch_start(self) -> None:
+        if self.hparams.freeze_bn:
+            self.net.freeze_bn()
+
+    def _forward_grouped(self, images: Tensor, datasets: list[str], iters: int, test_mode: bool) -> Any:
+        """Run the network, one call per calibration when a batch mixes datasets with different rigs."""
+        names = list(dict.fromkeys(datasets))
+        if len(names) == 1:
+            return self.net(images, self.grids_for(names[0]), iters=iters, test_mode=test_mode)
+        order: list[int] = []
+        outputs: list[Any] = []
+        for name in names:
+            idx = [i for i, d in enumerate(datasets) if d == name]
+            order += idx
+            outputs.append(self.net(images[idx], self.grids_for(name), iters=iters, test_mode=test_mode))
+        inverse = torch.argsort(torch.tensor(order, device=images.device))
+        if test_mode:
+            return torch.cat(outputs)[inverse]
+        return [torch.cat([o[i] for o in outputs])[inverse] for i in range(len(outputs[0]))]
+
+    @staticmethod
+    def _datasets(batch: Mapping[str, Any]) -> list[str]:
+        names = batch["dataset"]
+        return [names] if isinstance(names, str) else list(names)
+
+    # -- steps -------------------------------------------------------------------------------------------------
+
+    def forward(self, images: Tensor, grids: Tensor, iters: int | None = None) -> Tensor:
+        """Test-mode prediction: [B, 1, H, W] inverse-depth index in 0..N-1."""
+        return self.net(images, grids, iters=iters or self.hparams.eval_iters, test_mode=True)
+
+    def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> Tensor | None:
+        preds = self._forward_grouped(batch["images"], self._datasets(batch), self.hparams.train_iters, False)
+        gt, valid = batch["gt"][:, None], batch["valid"][:, None]
+        loss = sequence_loss(preds, gt, valid, gamma=self.hparams.loss_gamma)
+        if not torch.isfinite(loss):
+            frames = [f"{d}/{int(f):05d}" for d, f in zip(self._datasets(batch), batch["frame"])]
+            message = f"non-finite training loss {float(loss)} at global step {self.global_step} on frames {frames}"
+            if self.hparams.nonfinite_loss == "raise":
+                raise NonFiniteLossError(message + "; set module.nonfinite_loss=skip to skip such steps")
+            rank_zero_warn(f"skipping the update: {message}")
+            return None
+        bs = batch["images"].shape[0]
+        self.log("train/loss", loss, prog_bar=True, batch_size=bs)
+        with torch.no_grad():
+            err = ((preds[-1] - gt).abs() * valid).sum() / valid.sum().clamp(min=1) / self.num_invdepth * 100
+        self.log("train/MAE", err, batch_size=bs)
+        return loss
+
+    def _eval_step(self, batch: Mapping[str, Any], names: list[str], store: nn.ModuleDict, prefix: str,
+                   dataloader_idx: int) -> Tensor:
+        name = names[dataloader_idx]
+        pred = self._forward_grouped(batch["images"], self._datasets(batch), self.hparams.eval_iters, True)
+        metric = store[name]
+        metric.update(pred[:, 0], batch["gt"], batch["valid"])
+        return pred
+
+    def validation_step(self, batch: Mapping[str, Any], batch_idx: int, dataloader_idx: int = 0) -> None:
+        self._eval_step(batch, self.val_names, self.val_metrics, "val", dataloader_idx)
+
+    def test_step(self, batch: Mapping[str, Any], batch_idx: int, dataloader_idx: int = 0) -> None:
+        self._eval_step(batch, self.test_names, self.test_metrics, "test", dataloader_idx)
+
+    def _log_epoch_metrics(self, names: list[str], store: nn.ModuleDict, prefix: str) -> dict[str, dict[str, float]]:
+        results: dict[str, dict[str, float]] = {}
+        for name in names:
+            values = store[name].compute()
+            results[name] = {k: float(v) for k, v in values.items()}
+            self.log_dict({f"{prefix}/{name}/{k}": v for k, v in values.items()}, add_dataloader_idx=False,
+                          sync_dist=False)
+            store[name].reset()
+        return results
+
+    def on_validation_epoch_end(self) -> None:
+        results = self._log_epoch_metrics(self.val_names, self.val_metrics, "val")
+        if results:
+            # One number for checkpoint selection and progress bars: the mean MAE over the validation sets.
+            maes = [r["MAE"] for r in results.values() if not math.isnan(r["MAE"])]
+            if maes:
+                self.log("val/MAE", sum(maes) / len(maes), prog_bar=True)
+
+    def on_test_epoch_end(self) -> None:
+        self.test_results = self._log_epoch_metrics(self.test_names, self.test_metrics, "test")
+
+    def predict_step(self, batch: Mapping[str, Any], batch_idx: int, dataloader_idx: int = 0) -> dict[str, Any]:
+        pred = self._forward_grouped(batch["images"], self._datasets(batch), self.hparams.eval_iters, True)
+        return {"index": pred[:, 0], "frame": batch["frame"], "dataset": batch["dataset"]}
+
+    # -- optimisation ----------------------------------------------------------------------------------------
+
+    def configure_optimizers(self) -> dict[str, Any]:
+        opt = torch.optim.AdamW(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay,
+                                eps=self.hparams.eps)
+        # The official schedule runs 100 steps past the last one so the rate never reaches exactly 0.
+        total = int(self.trainer.estimated_stepping_batches) + 100
+        sched = torch.optim.lr_scheduler.OneCycleLR(opt, self.hparams.lr, total, pct_start=self.hparams.pct_start,
+                                                    cycle_momentum=False, anneal_strategy="linear")
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}

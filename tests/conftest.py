@@ -1,0 +1,71 @@
+"""Shared fixtures: a tiny OmniMVS-layout dataset written by hand, isolated cache and run folders."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from romnistereo.data.io import write_image, write_invdepth
+from romnistereo.geometry import OcamCamera, Rig
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "omnimvs_samples"
+CONF = Path(__file__).resolve().parents[1] / "conf"
+
+#: The tiny rig: 24x32 fisheyes (equidistant lens, 220 deg), panorama 8x32 (GT over the full sphere: 16x32), N=16.
+TINY_IMG = (24, 32)
+TINY_EQUI = (8, 32)
+TINY_N = 16
+TINY_MIN_DEPTH = 0.5
+
+
+def tiny_rig() -> Rig:
+    h, w = TINY_IMG
+    poses = [[0, 0, 0, 0, 0, 0.5], [0, math.pi / 2, 0, 0.5, 0, 0], [0, math.pi, 0, 0, 0, -0.5],
+             [0, -math.pi / 2, 0, -0.5, 0, 0]]
+    cams = tuple(
+        OcamCamera(cam_id=i + 1, poly=(-6.0, 0.0, 0.0), inv_poly=(6.0 * math.pi / 2, 6.0),
+                   center=((h - 1) / 2, (w - 1) / 2), affine=(1.0, 0.0, 0.0), image_size=TINY_IMG,
+                   max_fov_deg=220.0, pose=tuple(float(x) for x in p), img_dir=f"cam{i + 1}")
+        for i, p in enumerate(poses)
+    )
+    return Rig(cams, TINY_MIN_DEPTH, {"img_fmt": "cam%d/%05d.png"})
+
+
+def write_tiny_dataset(root: Path, frames: int = 6, test: int = 2, seed: int = 0) -> Path:
+    """An OmniMVS-layout folder with random RGB images and GT; ``synthetic.splits`` = last ``test`` frames test."""
+    rng = np.random.default_rng(seed)
+    doc = tiny_rig().to_config()
+    doc["dataset"].update({"start": 1, "step": 1, "end": frames})
+    doc["synthetic"] = {"splits": {"train": [[1, frames - test]], "test": [[frames - test + 1, frames]]}}
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "config.yaml").write_text(yaml.safe_dump(doc))
+    for f in range(1, frames + 1):
+        for cam in range(1, 5):
+            write_image(root / f"cam{cam}" / f"{f:05d}.png", rng.integers(0, 256, (*TINY_IMG, 3), dtype=np.uint8))
+        inv = rng.uniform(0.05, 1.0 / TINY_MIN_DEPTH, (TINY_EQUI[1] // 2, TINY_EQUI[1])).astype(np.float32)
+        write_invdepth(root / f"omnidepth_gt_{TINY_EQUI[1]}" / f"{f:05d}.tiff", inv)
+    return root
+
+
+@pytest.fixture
+def tiny_dataset(tmp_path: Path) -> Callable[..., Path]:
+    """Factory: ``tiny_dataset(name="tiny", frames=6, test=2)`` -> the dataset folder under ``tmp_path/data``."""
+
+    def make(name: str = "tiny", frames: int = 6, test: int = 2, seed: int = 0) -> Path:
+        return write_tiny_dataset(tmp_path / "data" / name, frames, test, seed)
+
+    return make
+
+
+@pytest.fixture(autouse=True)
+def isolated_dirs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Keep caches, runs and wandb files of every test inside its tmp folder."""
+    monkeypatch.setenv("ROMNI_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("ROMNI_RUNS_DIR", str(tmp_path / "runs"))
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")

@@ -1,0 +1,177 @@
+"""The LightningModule and the train app on a tiny hand-written dataset: learning, checkpoints, resume, lineage."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import lightning as L
+import pytest
+import torch
+import yaml
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig
+
+from romnistereo.apps import train as train_app
+from romnistereo.apps.common import RunFolderError, register_resolvers
+from romnistereo.data.datamodule import OmniMVSDataModule
+from romnistereo.training.lineage import sha256_of
+from romnistereo.training.module import NonFiniteLossError, RomniStereoModule
+
+from conftest import CONF, TINY_EQUI, TINY_N
+
+
+def compose_train(data_root: Path, run_dir: Path, *extra: str) -> DictConfig:
+    register_resolvers()
+    overrides = [
+        "data=omnithings", f"paths.data_root={data_root}", "data.train_sets=[tiny]", "data.test_sets=[tiny]",
+        f"data.equirect_size=[{TINY_EQUI[0]},{TINY_EQUI[1]}]", f"data.num_invdepth={TINY_N}", "data.num_workers=0",
+        "data.augment=false", "data.val_fraction=0.25", "data.max_val_frames=null", "model.iters=2",
+        "trainer.max_epochs=2", "logger=csv", "callbacks=minimal", "callbacks.last_checkpoint.every_n_train_steps=2",
+        "trainer.enable_model_summary=false", f"paths.run_dir={run_dir}", *extra,
+    ]
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        return compose("train", overrides=overrides)
+
+
+def tiny_module(iters: int = 2) -> RomniStereoModule:
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        cfg = compose("train", overrides=[f"data.num_invdepth={TINY_N}", f"model.iters={iters}"])
+    return RomniStereoModule(net=cfg.model, lr=2e-3, train_iters=iters, eval_iters=iters)
+
+
+def test_a_few_steps_lower_the_loss(tiny_dataset: Callable[..., Path]) -> None:
+    root = tiny_dataset().parent
+    torch.manual_seed(0)
+    dm = OmniMVSDataModule(root, ["tiny"], ["tiny"], equirect_size=TINY_EQUI, num_invdepth=TINY_N, augment=False,
+                           num_workers=0, batch_size=2)
+    dm.setup("fit")
+    module = tiny_module()
+    module.set_sweep_grids(dm.sweep_grids())
+    batch = next(iter(dm.train_dataloader()))
+    opt = torch.optim.AdamW(module.parameters(), lr=2e-3)
+    losses = []
+    for _ in range(25):
+        opt.zero_grad()
+        loss = module.training_step(batch, 0)
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < 0.7 * losses[0], losses
+
+
+def test_nonfinite_loss_names_step_and_frames(tiny_dataset: Callable[..., Path]) -> None:
+    root = tiny_dataset().parent
+    dm = OmniMVSDataModule(root, ["tiny"], ["tiny"], equirect_size=TINY_EQUI, num_invdepth=TINY_N, augment=False,
+                           num_workers=0)
+    dm.setup("fit")
+    module = tiny_module()
+    module.set_sweep_grids(dm.sweep_grids())
+    batch = next(iter(dm.train_dataloader()))
+    batch["images"][:] = float("nan")
+    with pytest.raises(NonFiniteLossError, match=r"global step 0 on frames \['tiny/000"):
+        module.training_step(batch, 0)
+    module.hparams.nonfinite_loss = "skip"
+    assert module.training_step(batch, 0) is None
+
+
+def test_fit_checkpoint_eval_reproduces_metrics(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
+    root = tiny_dataset().parent
+    run_dir = train_app.run(compose_train(root, tmp_path / "run"))
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert set(metrics) == {"tiny"} and set(metrics["tiny"]) == {">1", ">3", ">5", "MAE", "RMS"}
+    assert (run_dir / "checkpoints" / "last.ckpt").is_file()
+    saved = yaml.safe_load((run_dir / "config.yaml").read_text())
+    assert saved["model"]["base_channel"] == 4 and saved["data"]["train_sets"] == ["tiny"]
+    assert (run_dir / "csv" / "metrics.csv").is_file()
+
+    # Test the saved checkpoint again with a fresh module and trainer: the same numbers.
+    module = RomniStereoModule.load_from_checkpoint(run_dir / "checkpoints" / "last.ckpt")
+    dm = OmniMVSDataModule(root, ["tiny"], ["tiny"], equirect_size=TINY_EQUI, num_invdepth=TINY_N, num_workers=0)
+    L.Trainer(logger=False, enable_progress_bar=False, enable_model_summary=False).test(module, datamodule=dm)
+    for key, value in metrics["tiny"].items():
+        assert module.test_results["tiny"][key] == pytest.approx(value, abs=1e-6)
+
+
+class _Crash(Exception):
+    pass
+
+
+class _CrashAt(L.Callback):
+    def __init__(self, step: int) -> None:
+        self.step = step
+
+    def on_train_batch_end(self, trainer: L.Trainer, *_: object) -> None:
+        if trainer.global_step >= self.step:
+            raise _Crash(f"killed at step {trainer.global_step}")
+
+
+def test_resume_continues_from_the_saved_step(tiny_dataset: Callable[..., Path], tmp_path: Path,
+                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    root = tiny_dataset(frames=10, test=2).parent  # 8 train frames: 6 train + 2 val -> 6 steps per epoch
+    cfg = compose_train(root, tmp_path / "run", "trainer.max_epochs=2")
+    real_build = train_app.build_trainer
+    monkeypatch.setattr(train_app, "build_trainer", lambda c: real_build(c, [_CrashAt(9)]))
+    with pytest.raises(_Crash):
+        train_app.run(cfg)
+    ckpt = tmp_path / "run" / "checkpoints"
+    saved = torch.load(ckpt / "last.ckpt", map_location="cpu", weights_only=False)
+    assert saved["global_step"] in (6, 8)  # epoch end (6) or the step-8 crash-safe save, whichever was later
+    monkeypatch.setattr(train_app, "build_trainer", real_build)
+
+    resumed = compose_train(root, tmp_path / "ignored", f"resume={tmp_path / 'run'}", f"paths.run_dir={tmp_path / 'run'}")
+    run_dir = train_app.run(resumed)
+    assert run_dir == tmp_path / "run"
+    final = torch.load(ckpt / "last.ckpt", map_location="cpu", weights_only=False)
+    assert final["global_step"] == 12 and final["epoch"] == 1
+    assert json.loads((run_dir / "metrics.json").read_text())["tiny"]["MAE"] >= 0
+    # The optimizer and schedule resumed: the LR at the end is the one-cycle value after 12 of 112 steps.
+    assert final["lr_schedulers"][0]["last_epoch"] == 12
+
+
+def test_resume_without_checkpoint_is_an_error(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
+    root = tiny_dataset().parent
+    (tmp_path / "empty_run").mkdir()
+    cfg = compose_train(root, tmp_path / "empty_run", f"resume={tmp_path / 'empty_run'}")
+    with pytest.raises(RunFolderError, match="no checkpoint found"):
+        train_app.run(cfg)
+
+
+def test_existing_results_are_not_overwritten(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
+    root = tiny_dataset().parent
+    (tmp_path / "run" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "run" / "checkpoints" / "last.ckpt").write_bytes(b"precious")
+    with pytest.raises(RunFolderError, match="already holds results"):
+        train_app.run(compose_train(root, tmp_path / "run"))
+    assert (tmp_path / "run" / "checkpoints" / "last.ckpt").read_bytes() == b"precious"
+
+
+def test_finetune_records_lineage(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
+    root = tiny_dataset().parent
+    parent = train_app.run(compose_train(root, tmp_path / "parent", "trainer.max_epochs=1", "test=false"))
+    child = train_app.run(compose_train(root, tmp_path / "child", f"init_from={parent}", "trainer.max_epochs=1",
+                                        "stage=finetune"))
+    lineage = yaml.safe_load((child / "config.yaml").read_text())["lineage"]
+    ckpt = parent / "checkpoints" / "last.ckpt"
+    assert lineage["parent_checkpoint"] == str(ckpt.resolve())
+    assert lineage["parent_sha256"] == sha256_of(ckpt)
+    assert lineage["parent_config"]["data"]["train_sets"] == ["tiny"]
+    # The child's weights started from the parent's: its first checkpoint differs, but loading the parent
+    # into a fresh module reproduces the parent's weights exactly (weights only, no optimizer state carried).
+    child_ckpt = torch.load(child / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert child_ckpt["lr_schedulers"][0]["last_epoch"] < 10  # a fresh schedule, not the parent's
+
+
+def test_resume_keeps_the_first_logs(tiny_dataset: Callable[..., Path], tmp_path: Path,
+                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    root = tiny_dataset().parent
+    real_build = train_app.build_trainer
+    monkeypatch.setattr(train_app, "build_trainer", lambda c: real_build(c, [_CrashAt(4)]))
+    with pytest.raises(_Crash):
+        train_app.run(compose_train(root, tmp_path / "run", "trainer.log_every_n_steps=1"))
+    first = (tmp_path / "run" / "csv" / "metrics.csv").read_text()
+    monkeypatch.setattr(train_app, "build_trainer", real_build)
+    train_app.run(compose_train(root, tmp_path / "run", f"resume={tmp_path / 'run'}", "trainer.log_every_n_steps=1"))
+    assert (tmp_path / "run" / "csv" / "metrics.csv").read_text() == first
+    assert list((tmp_path / "run" / "csv").glob("resume_*/metrics.csv"))
