@@ -47,6 +47,28 @@ def resolve_checkpoint(path: str | os.PathLike, prefer: tuple[str, ...] = ("last
     raise RunFolderError(f"{p}: no such run folder or checkpoint file")
 
 
+def latest_finished_run(runs_dir: str | os.PathLike, task_name: str) -> Path:
+    """The newest run folder of ``task_name`` under ``runs_dir`` that finished (has metrics.json and last.ckpt).
+
+    Sweeps use it so that a finetune job finds its pretrain parent without hand-editing (``latest:<task_name>``).
+    """
+    base = Path(runs_dir).expanduser() / task_name
+    candidates = [p.parent.parent for p in base.glob("**/checkpoints/last.ckpt") if (p.parent.parent / "metrics.json").is_file()]
+    if not candidates:
+        raise RunFolderError(
+            f"{base}: no finished '{task_name}' run (a folder with checkpoints/last.ckpt and metrics.json); "
+            f"run that stage first or pass init_from=<checkpoint or run folder>"
+        )
+    return max(candidates, key=lambda p: (p / "metrics.json").stat().st_mtime)
+
+
+def resolve_init_source(source: str, runs_dir: str | os.PathLike) -> Path:
+    """``latest:<task>`` -> that task's newest finished run folder; anything else is a path."""
+    if str(source).startswith("latest:"):
+        return latest_finished_run(runs_dir, str(source).split(":", 1)[1])
+    return Path(str(source)).expanduser()
+
+
 def run_dir_of(path: str | os.PathLike) -> Path:
     """The run folder of a run folder or of a checkpoint inside ``<run>/checkpoints/``."""
     p = Path(path).expanduser().resolve()

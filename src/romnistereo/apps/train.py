@@ -19,13 +19,20 @@ from hydra.types import RunMode
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
-from romnistereo.apps.common import RunFolderError, conf_dir, register_resolvers, resolve_checkpoint
+from romnistereo.apps.common import (
+    RunFolderError,
+    conf_dir,
+    register_resolvers,
+    resolve_checkpoint,
+    resolve_init_source,
+)
 from romnistereo.report.console import metrics_table
 from romnistereo.training.checkpoint_io import AtomicCheckpointIO
 from romnistereo.training.lineage import RUN_CONFIG, init_from
 from romnistereo.training.module import RomniStereoModule
 
 METRICS_FILE = "metrics.json"
+TIMING_FILE = "timing.json"
 
 
 def _is_child_process() -> bool:
@@ -106,7 +113,7 @@ def run(cfg: DictConfig) -> Path:
     module = RomniStereoModule(net=cfg.model, data_spec=data_spec, **cfg.module)
     lineage = None
     if cfg.get("init_from") and resume_ckpt is None:
-        lineage = init_from(module.net, cfg.init_from)
+        lineage = init_from(module.net, resolve_init_source(cfg.init_from, cfg.paths.runs_dir))
     elif resume_ckpt is not None and (run_dir / RUN_CONFIG).is_file():
         lineage = (yaml.safe_load((run_dir / RUN_CONFIG).read_text()) or {}).get("lineage")
     trainer = build_trainer(cfg)
@@ -124,6 +131,7 @@ def run(cfg: DictConfig) -> Path:
         results = getattr(module, "test_results", {})
         if trainer.is_global_zero:
             (run_dir / METRICS_FILE).write_text(json.dumps(results, indent=2))
+            (run_dir / TIMING_FILE).write_text(json.dumps(getattr(module, "test_timing", {}), indent=2))
             print(metrics_table(results, title=f"test metrics ({cfg.task_name})"))
     if trainer.is_global_zero:
         print(f"run folder: {run_dir}")

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import platform
+import time
 from collections.abc import Mapping
 from typing import Any
 
@@ -17,6 +19,19 @@ from romnistereo.metrics import OmniMVSMetrics
 from romnistereo.model.loss import sequence_loss
 
 METRIC_NAMES = (">1", ">3", ">5", "MAE", "RMS")
+
+
+def describe_device(device: torch.device) -> str:
+    """A human-readable name of the machine a timing was taken on (GPU model, or CPU and core count)."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    name = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            name = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), name)
+    except OSError:
+        pass
+    return f"{name}, {torch.get_num_threads()} threads"
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -153,7 +168,14 @@ class RomniStereoModule(L.LightningModule):
     def _eval_step(self, batch: Mapping[str, Any], names: list[str], store: nn.ModuleDict, prefix: str,
                    dataloader_idx: int) -> Tensor:
         name = names[dataloader_idx]
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        start = time.perf_counter()
         pred = self._forward_grouped(batch["images"], self._datasets(batch), self.hparams.eval_iters, True)
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        if prefix == "test":
+            self._test_times.append((time.perf_counter() - start) / batch["images"].shape[0])
         metric = store[name]
         metric.update(pred[:, 0], batch["gt"], batch["valid"])
         return pred
@@ -182,8 +204,19 @@ class RomniStereoModule(L.LightningModule):
             if maes:
                 self.log("val/MAE", sum(maes) / len(maes), prog_bar=True)
 
+    def on_test_epoch_start(self) -> None:
+        self._test_times: list[float] = []
+
     def on_test_epoch_end(self) -> None:
         self.test_results = self._log_epoch_metrics(self.test_names, self.test_metrics, "test")
+        # Seconds per frame of the network's forward pass (after the first batch, which warms up).
+        times = sorted(self._test_times[1:] or self._test_times)
+        self.test_timing = {
+            "seconds_per_frame_median": times[len(times) // 2] if times else float("nan"),
+            "frames_timed": len(times),
+            "device": describe_device(self.device),
+            "iters": int(self.hparams.eval_iters),
+        }
 
     def predict_step(self, batch: Mapping[str, Any], batch_idx: int, dataloader_idx: int = 0) -> dict[str, Any]:
         pred = self._forward_grouped(batch["images"], self._datasets(batch), self.hparams.eval_iters, True)
