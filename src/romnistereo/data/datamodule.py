@@ -39,7 +39,8 @@ class StridedEvalSampler(Sampler[int]):
     """Rank ``r`` of ``n`` evaluates indices ``r, r+n, ...``: every frame exactly once over all ranks.
 
     Lightning's default DistributedSampler pads the last batch with repeated frames, which would count them twice
-    in the test metrics; the metric states are summed across ranks instead (see OmniMVSMetrics).
+    in the test metrics; the metric states are summed across ranks instead (see OmniMVSMetrics). A rank may get
+    one batch fewer than another, which is safe in ``trainer.test`` (Lightning does not wrap the model in DDP).
     """
 
     def __init__(self, length: int, rank: int, world_size: int) -> None:
@@ -187,14 +188,20 @@ class OmniMVSDataModule(L.LightningDataModule):
 
     # -- loaders -----------------------------------------------------------------------------------------------
 
-    def _loader(self, dataset: torch.utils.data.Dataset, shuffle: bool) -> DataLoader:
-        # The DataModule shards the data itself under DDP (the trainer configs set use_distributed_sampler: false):
-        # shuffled DistributedSampler for training, unpadded strides for evaluation.
+    def _loader(self, dataset: torch.utils.data.Dataset, kind: str) -> DataLoader:
+        # The DataModule shards the data itself under DDP (the trainer configs set use_distributed_sampler: false).
+        # Training: shuffled DistributedSampler. Validation runs inside fit, through the DDP-wrapped model, whose
+        # forward broadcasts BatchNorm buffers: every rank needs the same batch count, so it is padded (a repeated
+        # frame or two in the validation numbers). Test runs unwrapped: unpadded strides, every frame exactly once.
         rank, world = _distributed()
         sampler: Sampler[int] | None = None
         if world > 1:
-            sampler = (DistributedSampler(dataset, world, rank, shuffle=True, seed=self.seed, drop_last=True)
-                       if shuffle else StridedEvalSampler(len(dataset), rank, world))  # type: ignore[arg-type]
+            if kind == "test":
+                sampler = StridedEvalSampler(len(dataset), rank, world)  # type: ignore[arg-type]
+            else:
+                sampler = DistributedSampler(dataset, world, rank, shuffle=kind == "train", seed=self.seed,
+                                             drop_last=kind == "train")
+        shuffle = kind == "train"
         return DataLoader(
             dataset,
             batch_size=self.batch_size,
@@ -209,13 +216,13 @@ class OmniMVSDataModule(L.LightningDataModule):
 
     def train_dataloader(self) -> DataLoader:
         sets = self.datasets("train")
-        return self._loader(sets[0] if len(sets) == 1 else ConcatDataset(sets), shuffle=True)
+        return self._loader(sets[0] if len(sets) == 1 else ConcatDataset(sets), "train")
 
     def val_dataloader(self) -> list[DataLoader]:
-        return [self._loader(ds, shuffle=False) for ds in self.datasets("val")]
+        return [self._loader(ds, "val") for ds in self.datasets("val")]
 
     def test_dataloader(self) -> list[DataLoader]:
-        return [self._loader(ds, shuffle=False) for ds in self.datasets("test")]
+        return [self._loader(ds, "test") for ds in self.datasets("test")]
 
     def state_dict(self) -> dict[str, Any]:
         return {"root": str(self.root), "train_sets": self.train_sets, "test_sets": self.test_sets}
