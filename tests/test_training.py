@@ -93,6 +93,14 @@ def test_fit_checkpoint_eval_reproduces_metrics(tiny_dataset: Callable[..., Path
     for key, value in metrics["tiny"].items():
         assert module.test_results["tiny"][key] == pytest.approx(value, abs=1e-6)
 
+    # The constant-predictor reference, by hand: each test frame's median valid GT index everywhere.
+    baseline = json.loads((run_dir / "baseline_metrics.json").read_text())["tiny"]
+    errors = []
+    for sample in dm.datasets("test")[0]:
+        gt, valid = sample["gt"], sample["valid"]
+        errors.append(((gt[valid] - gt[valid].median()).abs() / TINY_N * 100).mean())
+    assert baseline["MAE"] == pytest.approx(float(torch.stack(errors).mean()), rel=1e-5)
+
 
 class _Crash(Exception):
     pass

@@ -33,6 +33,7 @@ from romnistereo.training.module import RomniStereoModule
 
 METRICS_FILE = "metrics.json"
 TIMING_FILE = "timing.json"
+BASELINE_FILE = "baseline_metrics.json"
 
 
 def _is_child_process() -> bool:
@@ -132,7 +133,11 @@ def run(cfg: DictConfig) -> Path:
         if trainer.is_global_zero:
             (run_dir / METRICS_FILE).write_text(json.dumps(results, indent=2))
             (run_dir / TIMING_FILE).write_text(json.dumps(getattr(module, "test_timing", {}), indent=2))
-            print(metrics_table(results, title=f"test metrics ({cfg.task_name})"))
+            print(metrics_table(results, title=f"test metrics ({cfg.task_name}), % of N"))
+            baseline = getattr(module, "test_baseline_results", {})
+            if baseline:
+                print(metrics_table(baseline, title="constant predictor (each frame's median GT), for reference"))
+                (run_dir / BASELINE_FILE).write_text(json.dumps(baseline, indent=2))
     if trainer.is_global_zero:
         print(f"run folder: {run_dir}")
     return run_dir

@@ -34,6 +34,16 @@ def describe_device(device: torch.device) -> str:
     return f"{name}, {torch.get_num_threads()} threads"
 
 
+def constant_prediction(gt: Tensor, valid: Tensor) -> Tensor:
+    """[B, H, W]: each frame's median valid GT inverse-depth index everywhere (0 for a frame without valid GT)."""
+    out = torch.zeros_like(gt)
+    for i in range(gt.shape[0]):
+        values = gt[i][valid[i]]
+        if values.numel():
+            out[i] = values.median()
+    return out
+
+
 class NonFiniteLossError(FloatingPointError):
     """A training loss that is NaN or inf; the message names the step and the frames."""
 
@@ -86,6 +96,8 @@ class RomniStereoModule(L.LightningModule):
         self._grids: dict[str, Tensor] = {}
         self.val_metrics = nn.ModuleDict()
         self.test_metrics = nn.ModuleDict()
+        # The constant predictor (each frame's median valid GT index everywhere): the floor a model must beat.
+        self.test_baselines = nn.ModuleDict()
         self.val_names: list[str] = []
         self.test_names: list[str] = []
 
@@ -111,7 +123,8 @@ class RomniStereoModule(L.LightningModule):
         self.set_sweep_grids(dm.sweep_grids())
         self.val_names = list(dm.val_names)
         self.test_names = list(dm.test_names)
-        for names, store in ((self.val_names, self.val_metrics), (self.test_names, self.test_metrics)):
+        for names, store in ((self.val_names, self.val_metrics), (self.test_names, self.test_metrics),
+                             (self.test_names, self.test_baselines)):
             for name in names:
                 if name not in store:
                     store[name] = OmniMVSMetrics(self.num_invdepth)
@@ -176,6 +189,8 @@ class RomniStereoModule(L.LightningModule):
             torch.cuda.synchronize(self.device)
         if prefix == "test":
             self._test_times.append((time.perf_counter() - start) / batch["images"].shape[0])
+            self.test_baselines[name].update(constant_prediction(batch["gt"], batch["valid"]), batch["gt"],
+                                             batch["valid"])
         metric = store[name]
         metric.update(pred[:, 0], batch["gt"], batch["valid"])
         return pred
@@ -209,6 +224,7 @@ class RomniStereoModule(L.LightningModule):
 
     def on_test_epoch_end(self) -> None:
         self.test_results = self._log_epoch_metrics(self.test_names, self.test_metrics, "test")
+        self.test_baseline_results = self._log_epoch_metrics(self.test_names, self.test_baselines, "baseline")
         # Seconds per frame of the network's forward pass (after the first batch, which warms up).
         times = sorted(self._test_times[1:] or self._test_times)
         self.test_timing = {
