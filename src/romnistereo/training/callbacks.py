@@ -1,0 +1,153 @@
+"""Lightning callbacks of the platform."""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from lightning.pytorch.loggers import TensorBoardLogger, WandbLogger
+from lightning.pytorch.utilities import rank_zero_only
+
+from romnistereo.data.io import write_image
+from romnistereo.visualize import colorize_invdepth, compose_figure, error_map, fisheye_montage, normalized_to_uint8
+
+log = logging.getLogger(__name__)
+
+
+class VisualizationCallback(L.Callback):
+    """Save and log a picture of the first validation batch of every validation set, every ``n`` epochs.
+
+    The picture shows the input fisheyes (2 x 2, from the batch's normalised images), the predicted inverse-depth
+    index as a colour map and, where the batch has valid GT, the GT colour map and the error map (index error,
+    0..10). It is written to ``<trainer.default_root_dir>/vis/epoch{E:03d}_{dataset}.png`` and logged to every
+    :class:`WandbLogger` (``log_image``) and :class:`TensorBoardLogger` (``add_image``) of the trainer.
+
+    The prediction is taken from ``outputs`` when the validation step returns a ``[B, 1, H, W]`` tensor (or a dict
+    with ``index``); otherwise (our module returns None) it is recomputed for that one batch with
+    ``pl_module(images, pl_module.grids_for(dataset))`` under ``torch.no_grad``. Only rank zero does any of this.
+
+    Args:
+        every_n_epochs: draw at the end of validation of epochs ``n - 1, 2n - 1, ...`` (0-based).
+        max_images: samples of the first batch drawn (stacked top to bottom in one picture).
+    """
+
+    def __init__(self, every_n_epochs: int = 1, max_images: int = 1) -> None:
+        super().__init__()
+        if every_n_epochs < 1 or max_images < 1:
+            raise ValueError(f"every_n_epochs and max_images must be >= 1, got {every_n_epochs}, {max_images}")
+        self.every_n_epochs = int(every_n_epochs)
+        self.max_images = int(max_images)
+        # One entry per validation dataloader of the current epoch: CPU tensors for drawing at the epoch's end.
+        self._pending: dict[int, dict[str, Any]] = {}
+        self._warned = False
+
+    # -- when ------------------------------------------------------------------------------------------------
+
+    def _active(self, trainer: L.Trainer) -> bool:
+        if trainer.sanity_checking or not trainer.is_global_zero:
+            return False
+        return (trainer.current_epoch + 1) % self.every_n_epochs == 0
+
+    # -- collect ---------------------------------------------------------------------------------------------
+
+    def _prediction(self, pl_module: L.LightningModule, outputs: Any, batch: dict[str, Any], k: int) -> torch.Tensor | None:
+        """[k, H, W] predicted inverse-depth index, from the step's outputs or recomputed."""
+        if isinstance(outputs, dict):
+            outputs = outputs.get("index", outputs.get("pred"))
+        if isinstance(outputs, torch.Tensor) and outputs.dim() in (3, 4):
+            pred = outputs[:k]
+        elif hasattr(pl_module, "grids_for"):
+            names = batch["dataset"]
+            name = names if isinstance(names, str) else names[0]
+            with torch.no_grad():
+                pred = pl_module(batch["images"][:k], pl_module.grids_for(name))
+        else:
+            if not self._warned:
+                log.warning("VisualizationCallback: the module returns no prediction and has no grids_for(); skipping")
+                self._warned = True
+            return None
+        if pred.dim() == 4:
+            pred = pred[:, 0]
+        return pred.detach().float().cpu()
+
+    def on_validation_batch_end(
+        self,
+        trainer: L.Trainer,
+        pl_module: L.LightningModule,
+        outputs: Any,
+        batch: Any,
+        batch_idx: int,
+        dataloader_idx: int = 0,
+    ) -> None:
+        if batch_idx != 0 or not self._active(trainer) or not isinstance(batch, dict) or "images" not in batch:
+            return
+        k = min(self.max_images, int(batch["images"].shape[0]))
+        pred = self._prediction(pl_module, outputs, batch, k)
+        if pred is None:
+            return
+        names = batch.get("dataset", f"val{dataloader_idx}")
+        name = names if isinstance(names, str) else str(names[0])
+        entry: dict[str, Any] = {"name": name, "images": batch["images"][:k].detach().float().cpu(), "pred": pred,
+                                 "num_invdepth": int(getattr(pl_module, "num_invdepth", 0) or 0)}
+        if "gt" in batch and "valid" in batch:
+            entry["gt"] = batch["gt"][:k].detach().float().cpu()
+            entry["valid"] = batch["valid"][:k].detach().bool().cpu()
+        self._pending[dataloader_idx] = entry
+
+    # -- draw ------------------------------------------------------------------------------------------------
+
+    @staticmethod
+    def figure(entry: dict[str, Any]) -> np.ndarray:
+        """[H', W', 3] uint8 RGB picture of one collected batch (see the class docstring)."""
+        pred = entry["pred"].numpy()
+        n = entry["num_invdepth"]
+        # The index is linear in inverse depth (from ~0): colour it against N - 1 so every epoch uses one scale.
+        top = float(n - 1) if n > 1 else float(np.nanmax(pred)) if np.isfinite(pred).any() else 1.0
+        rows = []
+        for i in range(pred.shape[0]):
+            rgb, fov = normalized_to_uint8(entry["images"][i])
+            panels = [colorize_invdepth(pred[i], top)]
+            if "valid" in entry and bool(entry["valid"][i].any()):
+                gt = entry["gt"][i].numpy()
+                valid = entry["valid"][i].numpy()
+                panels.append(colorize_invdepth(np.where(valid, gt, np.nan), top))
+                panels.append(error_map(pred[i], gt, valid, max_error=10))
+            rows.append(compose_figure(fisheye_montage(rgb, fov), panels))
+        width = max(r.shape[1] for r in rows)
+        rows = [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows]
+        return np.concatenate(rows, axis=0)
+
+    @staticmethod
+    def output_dir(trainer: L.Trainer) -> Path:
+        """``<default_root_dir>/vis`` (Lightning's default root is the working directory; our configs set it to
+        the run folder)."""
+        root = getattr(trainer, "default_root_dir", None) or getattr(trainer, "log_dir", None) or os.getcwd()
+        return Path(root) / "vis"
+
+    @rank_zero_only
+    def _emit(self, trainer: L.Trainer) -> None:
+        epoch = trainer.current_epoch
+        for idx in sorted(self._pending):
+            entry = self._pending[idx]
+            image = self.figure(entry)
+            name = entry["name"]
+            path = self.output_dir(trainer) / f"epoch{epoch:03d}_{name}.png"
+            write_image(path, image)
+            key = f"val/vis/{name}"
+            for logger in trainer.loggers:
+                if isinstance(logger, WandbLogger):
+                    logger.log_image(key=key, images=[image], step=trainer.global_step, caption=[f"epoch {epoch}"])
+                elif isinstance(logger, TensorBoardLogger):
+                    logger.experiment.add_image(key, image, global_step=trainer.global_step, dataformats="HWC")
+
+    def on_validation_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        try:
+            if self._pending and self._active(trainer):
+                self._emit(trainer)
+        finally:
+            self._pending.clear()
