@@ -9,7 +9,9 @@ defaults:
   - trainer: cpu
   - logger: wandb
   - callbacks: default
+  - variant: full          # ablation row of Tab. IV (conf/variant/); saved as the key `variant`
   - experiment: null
+  - profile: real          # real | synthetic: one switch to CPU-sized synthetic data (conf/profile/)
 
 task_name: train
 seed: 0

@@ -8,7 +8,7 @@ wandb:
   name: ${oc.select:run_name,null}
   group: ${group}
   tags: ${tags}
-  job_type: ${task_name}
+  job_type: ${stage}            # pretrain | finetune (null for a run without a stage)
   log_model: false
 csv:
   _target_: lightning.pytorch.loggers.CSVLogger

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +21,7 @@ from hydra.types import RunMode
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from romnistereo import __version__
 from romnistereo.apps.common import (
     RunFolderError,
     conf_dir,
@@ -78,6 +81,24 @@ def _guard_run_dir(run_dir: Path, resuming: bool, overwrite: bool) -> None:
         )
 
 
+def code_version() -> dict[str, Any]:
+    """``romnistereo.__version__`` and, when the package runs from a git checkout, its commit and dirty flag."""
+    info: dict[str, Any] = {"version": __version__, "git_commit": None, "git_dirty": None}
+    src = Path(__file__).resolve().parent
+    # --no-optional-locks: never touch the index of a checkout that others may be committing in.
+    git = ["git", "--no-optional-locks", "-C", str(src)]
+    try:
+        commit = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
+        if commit.returncode == 0:
+            info["git_commit"] = commit.stdout.strip()
+            status = subprocess.run([*git, "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                                    text=True, timeout=5)
+            info["git_dirty"] = bool(status.stdout.strip()) if status.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        pass  # no git here (an installed wheel): the version alone
+    return info
+
+
 def save_run_config(cfg: DictConfig, run_dir: Path, lineage: dict[str, Any] | None) -> None:
     """The resolved config (with lineage) as ``<run>/config.yaml``; a resumed run keeps the first one."""
     path = run_dir / RUN_CONFIG
@@ -85,6 +106,7 @@ def save_run_config(cfg: DictConfig, run_dir: Path, lineage: dict[str, Any] | No
         return
     doc = OmegaConf.to_container(cfg, resolve=True)
     assert isinstance(doc, dict)
+    doc["code"] = code_version()  # lets romni-report flag runs of one table made by different code
     if lineage is not None:
         doc["lineage"] = lineage
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -102,6 +124,19 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[Any] | None = None) -> 
 
 def run(cfg: DictConfig) -> Path:
     """Fit, test, write ``metrics.json``; return the run folder."""
+    failed = True
+    try:
+        run_dir = _run(cfg)
+        failed = False
+        return run_dir
+    finally:
+        # A wandb run left open is re-used by the next job of a Hydra multirun (Lightning's WandbLogger takes
+        # over wandb.run): close it so that every job logs into its own run.
+        if "wandb" in sys.modules and sys.modules["wandb"].run is not None:
+            sys.modules["wandb"].finish(exit_code=1 if failed else 0)
+
+
+def _run(cfg: DictConfig) -> Path:
     check_multirun_strategy(cfg)
     run_dir = Path(cfg.paths.run_dir)
     resume_ckpt = resolve_checkpoint(cfg.resume) if cfg.get("resume") else None

@@ -1,0 +1,8 @@
+# @package _global_
+# Ablation row 3 (paper Tab. IV): opposite adaptive weighting without the image-coordinate grid embedding.
+defaults:
+  - override /model/volume_generator: opposite_adaptive
+variant: no_grid_embedding
+model:
+  volume_generator:
+    grid_embedding: false

@@ -1,0 +1,107 @@
+"""The HTML dashboard as headless Chromium renders it: cells with the numbers, every image decoded, a non-blank page.
+
+Needs /usr/bin/chromium (Debian: ``apt-get install -y chromium``); run with ``pytest -m browser``.
+"""
+
+from __future__ import annotations
+
+import subprocess
+from html.parser import HTMLParser
+from pathlib import Path
+
+import pytest
+
+from romnistereo.report.cli import build_report
+
+from test_report import make_ablation, make_main
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = Path("/usr/bin/chromium")
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync", "--no-first-run", "--hide-scrollbars",
+         # Let the load event and its script run before the DOM is dumped.
+         "--virtual-time-budget=5000"]
+
+
+class _Cells(HTMLParser):
+    """Collects <body> attributes and the text of every <td> with its data-* attributes."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.body: dict[str, str] = {}
+        self.cells: list[tuple[dict[str, str], str]] = []
+        self._td: dict[str, str] | None = None
+        self._text: list[str] = []
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        if tag == "body":
+            self.body = {k: v or "" for k, v in attrs}
+        elif tag == "td":
+            self._td, self._text = {k: v or "" for k, v in attrs}, []
+
+    def handle_data(self, data: str) -> None:
+        if self._td is not None:
+            self._text.append(data)
+
+    def handle_endtag(self, tag: str) -> None:
+        if tag == "td" and self._td is not None:
+            self.cells.append((self._td, "".join(self._text).strip()))
+            self._td = None
+
+    def cell(self, table: str, row: str, kind: str, col: str) -> str:
+        for attrs, text in self.cells:
+            if (attrs.get("data-table"), attrs.get("data-row"), attrs.get("data-kind"), attrs.get("data-col")) == \
+                    (table, row, kind, col):
+                return text
+        raise KeyError((table, row, kind, col))
+
+
+def chromium(page: Path, profile: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    if not CHROMIUM.is_file():
+        pytest.skip("headless Chromium not installed (/usr/bin/chromium; Debian: apt-get install -y chromium)")
+    return subprocess.run([str(CHROMIUM), *FLAGS, f"--user-data-dir={profile}", *args, page.as_uri()],
+                          capture_output=True, text=True, timeout=120)
+
+
+@pytest.fixture
+def dashboard(tmp_path: Path) -> Path:
+    make_ablation(tmp_path / "runs")
+    make_main(tmp_path / "runs")
+    build_report([tmp_path / "runs"], tmp_path / "report")
+    return tmp_path / "report" / "index.html"
+
+
+def test_rendered_dashboard_shows_numbers_and_images(dashboard: Path, tmp_path: Path) -> None:
+    proc = chromium(dashboard, tmp_path / "profile", "--dump-dom")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    dom = _Cells()
+    dom.feed(proc.stdout)
+    # The inline script ran after load and found every image decoded (5 ablation rows x 1 dataset).
+    assert dom.body.get("data-rendered") == "true", dom.body
+    loaded, total = (int(x) for x in dom.body["data-images-loaded"].split("/"))
+    assert total == 5 and loaded == total
+    assert dom.cell("ablation", "full", "paper", "omnithings/>1") == "35.61"
+    assert dom.cell("ablation", "full", "ours", "omnithings/>1") == "505.00 (n=2)"
+    assert dom.cell("ablation", "full", "diff", "omnithings/>1") == f"{505.0 - 35.61:+.2f}"
+    assert dom.cell("main", "C32-finetune", "ours", "sunset/RMS") == "4044.00"
+    assert dom.cell("main", "C32-finetune", "paper", "sunset/RMS") == "1.61"
+    assert dom.cell("main", "C32-pretrain", "paper", "runtime") == "0.21 s (NVIDIA GTX 1080 Ti)"
+    statuses = [text for attrs, text in dom.cells if attrs.get("class", "").startswith("status-")]
+    assert statuses.count("failed") == 1 and statuses.count("unfinished") == 1
+
+
+def test_screenshot_is_not_blank(dashboard: Path, tmp_path: Path) -> None:
+    import cv2
+    import numpy as np
+
+    shot = tmp_path / "shot.png"
+    proc = chromium(dashboard, tmp_path / "profile", "--window-size=1280,4000", f"--screenshot={shot}")
+    assert proc.returncode == 0 and shot.is_file(), proc.stderr[-2000:]
+    image = cv2.imread(str(shot))
+    assert image is not None and image.shape[:2] == (4000, 1280)
+    ink = (image.min(axis=2) < 200).mean()  # share of non-white pixels: text, table lines, figures
+    assert 0.01 < ink < 0.9, ink
+    # The embedded figures' orange (BGR 0,128,255) shows on screen, so the images were painted, not just decoded.
+    orange = np.all(np.abs(image.astype(int) - (0, 128, 255)) < 40, axis=2).sum()
+    assert orange > 50, orange
