@@ -8,7 +8,7 @@ only primitives around the rig (room walls, the background sphere) face it from 
 
 Presets (minimum depth written as ``config.omnimvs_sweep_min_depth``):
 
-* ``omnithings`` (1.0 m): 16-32 random textured spheres, ellipsoids, oriented boxes and cylinders of varied size in
+* ``omnithings`` (1.0 m): 48-80 random textured spheres, ellipsoids, oriented boxes and cylinders of varied size in
   every direction, their nearest points uniform in inverse depth from 1.0 m to ~0.55 R, inside a textured background
   sphere of radius R in 16-32 m, so every pixel has a finite depth (as in OmniThings).
 * ``omnihouse`` (1.0 m): a room (floor, ceiling, four walls as planes) 4-10 m wide with cabinets, tables on legs,
@@ -343,12 +343,20 @@ def _omnithings_geometry(rng: np.random.Generator, min_depth: float) -> list[Pri
     prims: list[Primitive] = [bg]
     near = min_depth * DEPTH_MARGIN
     far = 0.55 * inner
-    for _ in range(int(rng.integers(16, 33))):
+    # Dense enough that objects, not the far background, fill most of the +-45 deg band the network sees, as in
+    # OmniThings: otherwise a constant far prediction is nearly right and training learns little stereo.
+    for _ in range(int(rng.integers(48, 81))):
         # Uniform in inverse depth: every part of the sweep's index range gets objects.
         d_near = 1.0 / rng.uniform(1.0 / far, 1.0 / near)
-        bound = d_near * rng.uniform(0.12, 0.5)
+        bound = d_near * rng.uniform(0.15, 0.6)
         bound = min(bound, 0.45 * (inner - 0.5 - d_near))
-        center = _random_direction(rng) * (d_near + bound)
+        direction = _random_direction(rng)
+        if rng.uniform() < 0.75:  # mostly within the panorama's latitude band
+            lat = rng.uniform(-0.8, 0.8)
+            horizontal = direction * np.array([1.0, 0.0, 1.0])
+            horizontal /= max(float(np.linalg.norm(horizontal)), 1e-9)
+            direction = horizontal * math.cos(lat) + np.array([0.0, math.sin(lat), 0.0])
+        center = direction * (d_near + bound)
         prims.append(_random_object(rng, center, bound, d_near + bound))
     return prims
 
