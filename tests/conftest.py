@@ -23,17 +23,25 @@ TINY_N = 16
 TINY_MIN_DEPTH = 0.5
 
 
-def tiny_rig() -> Rig:
-    h, w = TINY_IMG
+def tiny_camera(cam_id: int, pose: list[float], img_size: tuple[int, int] = TINY_IMG, f: float | None = None) -> OcamCamera:
+    """Equidistant lens ``rho = f * angle-from-axis`` (f = height/4 by default: the 220 deg FoV fills the image).
+
+    Only ``inv_poly`` is equidistant; ``poly`` is a pinhole stand-in, so exact (refined) projections beyond 90 deg
+    differ from the sweep's. Tests that need both directions consistent use their own lens.
+    """
+    h, w = img_size
+    f = h / 4.0 if f is None else f
+    return OcamCamera(cam_id=cam_id, poly=(-f, 0.0, 0.0), inv_poly=(f * math.pi / 2, f),
+                      center=((h - 1) / 2, (w - 1) / 2), affine=(1.0, 0.0, 0.0), image_size=img_size,
+                      max_fov_deg=220.0, pose=tuple(float(x) for x in pose), img_dir=f"cam{cam_id}")
+
+
+def tiny_rig(img_size: tuple[int, int] = TINY_IMG, min_depth: float = TINY_MIN_DEPTH) -> Rig:
+    """Four tiny cameras 0.5 m from the centre, looking front, right, back, left."""
     poses = [[0, 0, 0, 0, 0, 0.5], [0, math.pi / 2, 0, 0.5, 0, 0], [0, math.pi, 0, 0, 0, -0.5],
              [0, -math.pi / 2, 0, -0.5, 0, 0]]
-    cams = tuple(
-        OcamCamera(cam_id=i + 1, poly=(-6.0, 0.0, 0.0), inv_poly=(6.0 * math.pi / 2, 6.0),
-                   center=((h - 1) / 2, (w - 1) / 2), affine=(1.0, 0.0, 0.0), image_size=TINY_IMG,
-                   max_fov_deg=220.0, pose=tuple(float(x) for x in p), img_dir=f"cam{i + 1}")
-        for i, p in enumerate(poses)
-    )
-    return Rig(cams, TINY_MIN_DEPTH, {"img_fmt": "cam%d/%05d.png"})
+    cams = tuple(tiny_camera(i + 1, p, img_size) for i, p in enumerate(poses))
+    return Rig(cams, min_depth, {"img_fmt": "cam%d/%05d.png"})
 
 
 def write_tiny_dataset(root: Path, frames: int = 6, test: int = 2, seed: int = 0) -> Path:

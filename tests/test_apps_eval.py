@@ -18,10 +18,11 @@ from romnistereo.apps.inference import load_for_inference
 from romnistereo.data.datamodule import collate
 from romnistereo.data.io import write_image, write_invdepth
 from romnistereo.data.omnimvs import OmniMVSDataset, OmniMVSOptions
-from romnistereo.geometry import OcamCamera, Rig
 from romnistereo.metrics import OmniMVSMetrics
 from romnistereo.model import RomniStereo, save_official_checkpoint
 from romnistereo.training.module import RomniStereoModule
+
+from conftest import tiny_rig
 
 METRIC_KEYS = {">1", ">3", ">5", "MAE", "RMS"}
 # The tiny rig of tests/test_data_omnimvs.py, at 48x64 fisheyes; panorama 16x64 (GT 32x64 full sphere), N = 16.
@@ -39,23 +40,10 @@ NET_CFG = {
 }
 
 
-def tiny_camera(cam_id: int, pose: list[float], f: float = 12.0) -> OcamCamera:
-    h, w = IMG_SIZE
-    return OcamCamera(cam_id=cam_id, poly=(-f, 0.0, 0.0), inv_poly=(f * math.pi / 2, f),
-                      center=((h - 1) / 2, (w - 1) / 2), affine=(1.0, 0.0, 0.0), image_size=IMG_SIZE,
-                      max_fov_deg=220.0, pose=tuple(pose))
-
-
-def tiny_rig() -> Rig:
-    poses = [[0, 0, 0, 0, 0, 0.5], [0, math.pi / 2, 0, 0.5, 0, 0], [0, math.pi, 0, 0, 0, -0.5],
-             [0, -math.pi / 2, 0, -0.5, 0, 0]]
-    return Rig(tuple(tiny_camera(i + 1, p) for i, p in enumerate(poses)), MIN_DEPTH, {"img_fmt": "cam%d/%05d.png"})
-
-
 def make_dataset(root: Path, frames: tuple[int, ...], gt_frames: tuple[int, ...], splits: dict | None = None) -> Path:
     """An OmniMVS-layout folder: config.yaml, cam1..cam4 grey PNGs, omnidepth_gt_64 TIFFs for ``gt_frames``."""
     rng = np.random.default_rng(0)
-    doc = tiny_rig().to_config()
+    doc = tiny_rig(IMG_SIZE, MIN_DEPTH).to_config()
     doc["dataset"].update({"start": frames[0], "step": 1, "end": frames[-1]})
     if splits is not None:
         doc["synthetic"] = {"splits": splits}

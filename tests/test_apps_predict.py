@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import sys
 from pathlib import Path
 
@@ -15,9 +14,11 @@ import yaml
 
 from romnistereo.apps.predict import main
 from romnistereo.data.io import read_image, read_invdepth, write_image
-from romnistereo.geometry import OcamCamera, Rig, spherical_rays
+from romnistereo.geometry import spherical_rays
 from romnistereo.model import RomniStereo, save_official_checkpoint
 from romnistereo.training.module import RomniStereoModule
+
+from conftest import tiny_rig
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "omnimvs_samples"
 SMALL = ("data.equirect_size=[32,128]", "data.num_invdepth=32", "model.iters=2")
@@ -34,18 +35,9 @@ NET_CFG = {
 }
 
 
-def tiny_camera(cam_id: int, pose: list[float], f: float = 12.0) -> OcamCamera:
-    h, w = IMG_SIZE
-    return OcamCamera(cam_id=cam_id, poly=(-f, 0.0, 0.0), inv_poly=(f * math.pi / 2, f),
-                      center=((h - 1) / 2, (w - 1) / 2), affine=(1.0, 0.0, 0.0), image_size=IMG_SIZE,
-                      max_fov_deg=220.0, pose=tuple(pose))
-
-
 def make_folder(root: Path, frames: tuple[int, ...] = (1, 2)) -> Path:
     """OmniMVS layout without GT: config.yaml (frames start..end) and cam1..cam4 RGB PNGs."""
-    poses = [[0, 0, 0, 0, 0, 0.5], [0, math.pi / 2, 0, 0.5, 0, 0], [0, math.pi, 0, 0, 0, -0.5],
-             [0, -math.pi / 2, 0, -0.5, 0, 0]]
-    rig = Rig(tuple(tiny_camera(i + 1, p) for i, p in enumerate(poses)), 0.5, {"img_fmt": "cam%d/%05d.png"})
+    rig = tiny_rig(IMG_SIZE, 0.5)
     doc = rig.to_config()
     doc["dataset"].update({"start": frames[0], "step": 1, "end": frames[-1]})
     root.mkdir(parents=True)

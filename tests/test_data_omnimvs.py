@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +20,9 @@ from romnistereo.data.omnimvs import (
 )
 from romnistereo.data.splits import UnknownDatasetError
 from romnistereo.data.transforms import AugmentOptions, rgb_to_grey
-from romnistereo.geometry import ConfigError, InvDepthScale, OcamCamera, Rig
+from romnistereo.geometry import ConfigError, InvDepthScale
+
+from conftest import tiny_rig
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "omnimvs_samples"
 
@@ -31,26 +32,6 @@ EQUI = (8, 32)
 N_INV = 16
 MIN_DEPTH = 0.5
 OPTS = OmniMVSOptions(equirect_size=EQUI, num_invdepth=N_INV)
-
-
-def tiny_camera(cam_id: int, pose: list[float], f: float = 6.0) -> OcamCamera:
-    """Equidistant lens rho = f * angle-from-axis: a 220 deg FoV is a disc of radius ~11.5 px in a 24x32 image."""
-    h, w = IMG_SIZE
-    return OcamCamera(
-        cam_id=cam_id,
-        poly=(-f, 0.0, 0.0),
-        inv_poly=(f * math.pi / 2, f),
-        center=((h - 1) / 2, (w - 1) / 2),
-        affine=(1.0, 0.0, 0.0),
-        image_size=IMG_SIZE,
-        max_fov_deg=220.0,
-        pose=tuple(pose),
-    )
-
-
-def tiny_rig() -> Rig:
-    poses = [[0, 0, 0, 0, 0, 0.5], [0, math.pi / 2, 0, 0.5, 0, 0], [0, math.pi, 0, 0, 0, -0.5], [0, -math.pi / 2, 0, -0.5, 0, 0]]
-    return Rig(tuple(tiny_camera(i + 1, p) for i, p in enumerate(poses)), MIN_DEPTH, {"img_fmt": "cam%d/%05d.png"})
 
 
 def make_dataset(
