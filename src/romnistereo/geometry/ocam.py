@@ -154,7 +154,7 @@ class OcamCamera:
         col = row_n.mul_(e).add_(col_n).add_(self.center[1])
         return col, row, valid
 
-    def _refine_rho(self, rho: torch.Tensor, norm: torch.Tensor, z: torch.Tensor, steps: int = 4) -> torch.Tensor:
+    def _refine_rho(self, rho: torch.Tensor, norm: torch.Tensor, z: torch.Tensor, steps: int = 10) -> torch.Tensor:
         """Newton's method on ``rho*cos(a) + poly(rho)*sin(a) = 0`` (a = angle from the axis), from ``rho``."""
         length = torch.sqrt(norm * norm + z * z)
         cos_a, sin_a = z / length, norm / length
@@ -163,7 +163,10 @@ class OcamCamera:
         for _ in range(steps):
             g = rho * cos_a + polyval_ascending(poly, rho) * sin_a
             dg = cos_a + polyval_ascending(dpoly, rho) * sin_a
-            rho = rho - g / dg
+            step = g / dg
+            rho = rho - step
+            if rho.numel() == 0 or float(step.abs().max()) < 1e-9:  # quadratic convergence: usually 2-3 steps
+                break
         return rho
 
     def fov_mask(self) -> torch.Tensor:
