@@ -9,6 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from hydra import compose, initialize_config_dir
+from omegaconf import DictConfig
+
+from romnistereo.apps.common import register_resolvers
 
 from romnistereo.data.io import write_image, write_invdepth
 from romnistereo.geometry import OcamCamera, Rig
@@ -58,6 +62,20 @@ def write_tiny_dataset(root: Path, frames: int = 6, test: int = 2, seed: int = 0
         inv = rng.uniform(0.05, 1.0 / TINY_MIN_DEPTH, (TINY_EQUI[1] // 2, TINY_EQUI[1])).astype(np.float32)
         write_invdepth(root / f"omnidepth_gt_{TINY_EQUI[1]}" / f"{f:05d}.tiff", inv)
     return root
+
+
+def compose_tiny_train(data_root: Path, run_dir: Path, *extra: str) -> DictConfig:
+    """The train config on the tiny dataset under ``data_root`` (named ``tiny``), writing into ``run_dir``."""
+    register_resolvers()
+    overrides = [
+        "data=omnithings", f"paths.data_root={data_root}", "data.train_sets=[tiny]", "data.test_sets=[tiny]",
+        f"data.equirect_size=[{TINY_EQUI[0]},{TINY_EQUI[1]}]", f"data.num_invdepth={TINY_N}", "data.num_workers=0",
+        "data.augment=false", "data.val_fraction=0.25", "data.max_val_frames=null", "model.iters=2",
+        "trainer.max_epochs=2", "logger=csv", "callbacks=minimal", "callbacks.last_checkpoint.every_n_train_steps=2",
+        "trainer.enable_model_summary=false", f"paths.run_dir={run_dir}", *extra,
+    ]
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        return compose("train", overrides=overrides)
 
 
 @pytest.fixture

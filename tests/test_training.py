@@ -11,28 +11,14 @@ import pytest
 import torch
 import yaml
 from hydra import compose, initialize_config_dir
-from omegaconf import DictConfig
 
 from romnistereo.apps import train as train_app
-from romnistereo.apps.common import RunFolderError, register_resolvers
+from romnistereo.apps.common import RunFolderError
 from romnistereo.data.datamodule import OmniMVSDataModule
 from romnistereo.training.lineage import sha256_of
 from romnistereo.training.module import NonFiniteLossError, RomniStereoModule
 
-from conftest import CONF, TINY_EQUI, TINY_N
-
-
-def compose_train(data_root: Path, run_dir: Path, *extra: str) -> DictConfig:
-    register_resolvers()
-    overrides = [
-        "data=omnithings", f"paths.data_root={data_root}", "data.train_sets=[tiny]", "data.test_sets=[tiny]",
-        f"data.equirect_size=[{TINY_EQUI[0]},{TINY_EQUI[1]}]", f"data.num_invdepth={TINY_N}", "data.num_workers=0",
-        "data.augment=false", "data.val_fraction=0.25", "data.max_val_frames=null", "model.iters=2",
-        "trainer.max_epochs=2", "logger=csv", "callbacks=minimal", "callbacks.last_checkpoint.every_n_train_steps=2",
-        "trainer.enable_model_summary=false", f"paths.run_dir={run_dir}", *extra,
-    ]
-    with initialize_config_dir(str(CONF), version_base="1.3"):
-        return compose("train", overrides=overrides)
+from conftest import CONF, TINY_EQUI, TINY_N, compose_tiny_train as compose_train
 
 
 def tiny_module(iters: int = 2) -> RomniStereoModule:

@@ -1,0 +1,31 @@
+"""Fault injection for subprocess tests (importable with PYTHONPATH=tests/helpers)."""
+
+from __future__ import annotations
+
+import os
+
+import lightning as L
+
+
+class CrashOnRank(L.Callback):
+    """Raise on one DDP rank at a given step, to check that the whole job exits instead of hanging."""
+
+    def __init__(self, rank: int = 1, step: int = 1) -> None:
+        self.rank = rank
+        self.step = step
+
+    def on_train_batch_start(self, trainer: L.Trainer, *_: object) -> None:
+        if trainer.global_rank == self.rank and trainer.global_step >= self.step:
+            raise RuntimeError(f"injected failure on rank {self.rank} (pid {os.getpid()})")
+
+
+class SlowSteps(L.Callback):
+    """Sleep after every batch so a test can kill the run mid-way at a predictable pace."""
+
+    def __init__(self, seconds: float = 0.3) -> None:
+        self.seconds = seconds
+
+    def on_train_batch_end(self, *_: object) -> None:
+        import time
+
+        time.sleep(self.seconds)
