@@ -137,3 +137,15 @@ def test_a_failing_ddp_rank_fails_the_whole_job(tiny_dataset: Callable[..., Path
     assert proc.returncode != 0
     assert "injected failure on rank 1" in proc.stdout + proc.stderr
     assert time.monotonic() - start < 200
+
+
+def test_init_from_another_architecture_names_the_keys(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
+    from romnistereo.apps import train as train_app
+    from romnistereo.model.official import CheckpointMismatchError
+
+    root = tiny_dataset().parent
+    parent = train_app.run(compose_train(root, tmp_path / "c4", "trainer.max_epochs=1", "test=false"))
+    with pytest.raises(CheckpointMismatchError, match=r"mis-shaped keys .*encoder") as err:
+        train_app.run(compose_train(root, tmp_path / "c8", f"init_from={parent}", "model.base_channel=8"))
+    assert str(parent / "checkpoints" / "last.ckpt") in str(err.value)
+    assert not (tmp_path / "c8" / "checkpoints").exists()  # failed before any training
