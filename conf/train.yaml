@@ -10,7 +10,7 @@ defaults:
   - logger: wandb
   - callbacks: default
   - variant: full          # ablation row of Tab. IV (conf/variant/); saved as the key `variant`
-  - experiment: null
+  - experiment: main       # the main job (conf/experiment/main.yaml); experiment=pretrain|finetune|... replaces it
   - profile: real          # real | synthetic: one switch to CPU-sized synthetic data (conf/profile/)
 
 task_name: train
