@@ -5,7 +5,18 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
+
+from romnistereo.model.gradbank import GradientBank
+
+
+def _gather_taps(flat: Tensor, taps: Tensor) -> Tensor:
+    return torch.gather(flat, -1, taps)
+
+
+def _gather_taps_backward(buffer: Tensor, grad: Tensor, taps: Tensor) -> None:
+    buffer.scatter_add_(-1, taps, grad)
 
 
 class CorrPyramid:
@@ -13,6 +24,10 @@ class CorrPyramid:
 
     C = <S_ref, S_tgt> / sqrt(C) over channels -> [B, h, w, n]; level l (l = 0..levels-1) average-pools
     the depth axis by 2^l (a trailing odd plane is dropped, as ``avg_pool`` does).
+
+    All levels live in one tensor [B, h, w, sum_l (n_l + 2)], each level framed by a zero plane on either side,
+    so that one ``gather`` per iteration reads every level's taps and out-of-range taps read those zeros (no
+    masks). ``pyramid`` holds the levels as views into it.
 
     Args:
         reference: [B, C, h, w, n] reference volume (float).
@@ -24,15 +39,49 @@ class CorrPyramid:
     def __init__(self, reference: Tensor, target: Tensor, num_levels: int = 4, radius: int = 4) -> None:
         if reference.shape != target.shape:
             raise ValueError(f"reference {tuple(reference.shape)} and target {tuple(target.shape)} differ")
-        self.num_levels = num_levels
-        self.radius = radius
         channels = reference.shape[1]
         corr = torch.einsum("bchwn,bchwn->bhwn", reference, target) / math.sqrt(channels)
-        self.pyramid: list[Tensor] = [corr]
+        self._build(corr, num_levels, radius)
+
+    @classmethod
+    def from_correlation(cls, corr: Tensor, num_levels: int = 4, radius: int = 4) -> CorrPyramid:
+        """The pyramid of an already computed (normalised) correlation volume [B, h, w, n]."""
+        pyramid = cls.__new__(cls)
+        pyramid._build(corr, num_levels, radius)
+        return pyramid
+
+    def _build(self, corr: Tensor, num_levels: int, radius: int) -> None:
+        if num_levels < 1:
+            raise ValueError(f"num_levels must be >= 1, got {num_levels}")
+        self.num_levels = num_levels
+        self.radius = radius
+        levels = [corr]
         for _ in range(1, num_levels):
             n = corr.shape[-1] // 2
             corr = corr[..., : 2 * n].unflatten(-1, (n, 2)).mean(-1)
-            self.pyramid.append(corr)
+            levels.append(corr)
+        self.sizes = [level.shape[-1] for level in levels]
+        self.flat = torch.cat([F.pad(level, (1, 1)) for level in levels], dim=-1)
+        starts, start = [], 0
+        for size in self.sizes:
+            starts.append(start + 1)  # first real plane of the level (after its leading zero plane)
+            start += size + 2
+        self.pyramid: list[Tensor] = [self.flat[..., s : s + n] for s, n in zip(starts, self.sizes)]
+        # Training: the 12 lookups' gradients go into one buffer (see romnistereo.model.gradbank).
+        self._bank = GradientBank(self.flat)
+        self._starts = starts
+        self._constants: dict[tuple[torch.device, torch.dtype], tuple[Tensor, Tensor, Tensor, Tensor]] = {}
+
+    def _consts(self, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        key = (device, dtype)
+        if key not in self._constants:
+            self._constants[key] = (
+                torch.tensor([0.5**lvl for lvl in range(self.num_levels)], device=device, dtype=dtype),
+                torch.tensor(self._starts, device=device, dtype=dtype)[:, None],
+                torch.tensor(self.sizes, device=device, dtype=dtype)[:, None],
+                torch.arange(-self.radius, self.radius + 2, device=device, dtype=dtype),
+            )
+        return self._constants[key]
 
     @property
     def out_channels(self) -> int:
@@ -50,19 +99,19 @@ class CorrPyramid:
             linearly interpolated along depth, with zeros outside [0, n_l - 1] (the same values as
             ``grid_sample`` with ``align_corners=True`` and zero padding in the official code).
         """
-        r = self.radius
+        b, _, h, w = index.shape
+        levels, taps = self.num_levels, 2 * self.radius + 2
         # A NaN estimate (diverged training) reads zeros instead of an out-of-range gather; the loss check names it.
-        pos = torch.nan_to_num(index[:, 0, :, :, None], nan=-1e4, posinf=1e4, neginf=-1e4)  # [B, h, w, 1]
-        offsets = torch.arange(-r, r + 2, device=index.device, dtype=index.dtype)  # 2r+2 integer taps
-        samples = []
-        for level, corr in enumerate(self.pyramid):
-            x = pos / 2**level
-            x0 = torch.floor(x)
-            frac = (x - x0).to(corr.dtype)
-            taps = x0 + offsets  # [B, h, w, 2r+2]
-            inside = (taps >= 0) & (taps <= corr.shape[-1] - 1)
-            taps_idx = taps.clamp(0, corr.shape[-1] - 1).long()
-            vals = torch.gather(corr, -1, taps_idx) * inside.to(corr.dtype)
-            # Sample k lies between taps k and k+1 with the same fractional part for every k.
-            samples.append(vals[..., :-1] * (1 - frac) + vals[..., 1:] * frac)
-        return torch.cat(samples, dim=-1).permute(0, 3, 1, 2).contiguous()
+        pos = torch.nan_to_num(index[:, 0], nan=-1e4, posinf=1e4, neginf=-1e4)  # [B, h, w]
+        scale, first, upper, offsets = self._consts(pos.device, pos.dtype)
+        x = pos[..., None] * scale  # [B, h, w, L]; exact: powers of two
+        x0 = torch.floor(x)
+        frac = (x - x0).to(self.flat.dtype)
+        # Integer taps x0-r .. x0+r+1 of every level; -1 and n_l are that level's zero planes, beyond is clamped there.
+        tap = torch.clamp(x0[..., None] + offsets, min=-1)
+        tap = torch.minimum(tap, upper).add_(first)
+        vals = self._bank.read(_gather_taps, _gather_taps_backward, tap.view(b, h, w, levels * taps).long())
+        vals = vals.view(b, h, w, levels, taps)
+        # Sample k lies between taps k and k+1 with the same fractional part for every k.
+        out = torch.lerp(vals[..., :-1], vals[..., 1:], frac[..., None])
+        return out.view(b, h, w, -1).permute(0, 3, 1, 2).contiguous()

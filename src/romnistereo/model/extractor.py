@@ -11,6 +11,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 
+#: From this many channels the CPU extractor runs channels-last.
+CHANNELS_LAST_MIN_CHANNELS = 16
+
+
 class ConvBNReLU(nn.Module):
     """A 2-D convolution, optional BatchNorm, optional residual addition, optional ReLU.
 
@@ -35,15 +39,27 @@ class ConvBNReLU(nn.Module):
         self.use_relu = relu
 
     def forward(self, x: Tensor, residual: Tensor | None = None) -> Tensor:
-        """x: [B, Cin, H, W] -> [B, Cout, H', W']; ``residual`` (if given) has the output's shape."""
-        x = self.conv(x)
-        if self.bn is not None:
-            x = self.bn(x)
+        """x: [B, Cin, H, W] -> [B, Cout, H', W']; ``residual`` (if given) has the output's shape.
+
+        With the BatchNorm in eval mode (inference, or frozen BN) it is folded into the conv's weight and bias,
+        which saves a pass over the feature map (same values up to rounding; gradients still reach every
+        parameter). The residual addition and the ReLU then run in place on the conv's fresh output.
+        """
+        conv, bn = self.conv, self.bn
+        if bn is not None and bn.training:
+            x = bn(conv(x))
+            if residual is not None:
+                x = x + residual
+            return F.relu(x) if self.use_relu else x
+        weight, bias = conv.weight, conv.bias
+        if bn is not None:
+            scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+            weight = weight * scale[:, None, None, None]
+            bias = (bias - bn.running_mean) * scale + bn.bias
+        x = F.conv2d(x, weight, bias, conv.stride, conv.padding, conv.dilation, conv.groups)
         if residual is not None:
-            x = x + residual
-        if self.use_relu:
-            x = F.relu(x)
-        return x
+            x = x.add_(residual)
+        return x.relu_() if self.use_relu else x
 
 
 class UnaryExtractor(nn.Module):
@@ -90,6 +106,13 @@ class UnaryExtractor(nn.Module):
             # Grey input: sum over the input channels, exactly as the official extractor.
             images = images.sum(dim=1, keepdim=True)
         x = self.layers[0](images)
+        if x.device.type == "cpu" and x.shape[1] >= CHANNELS_LAST_MIN_CHANNELS and not (
+            torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in self.parameters()))
+        ):
+            # Inference: oneDNN's channels-last 3x3 kernels are ~25 % faster from 16 channels on; the output is also
+            # the layout the sweep's gather tables want. Not in training: their weight gradients are 2x slower
+            # than NCHW's (BENCHMARKS.md).
+            x = x.contiguous(memory_format=torch.channels_last)
         for i in range(1, 17, 2):
             x = self.layers[i + 1](self.layers[i](x), residual=x)
         return self.layers[17](x)

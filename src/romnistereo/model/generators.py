@@ -69,7 +69,36 @@ class VolumeGenerator(nn.Module):
         context volume of the adaptive context.
     """
 
+    #: Whether the fused form (:meth:`fisheye_table` + :meth:`combine`) is implemented; the model's fast path
+    #: needs it, else it uses :meth:`forward`.
+    supports_fused: bool = False
+
     def forward(self, volumes: list[Tensor], grids: Tensor) -> tuple[Tensor, Tensor]:
+        raise NotImplementedError
+
+    # -- fused form (see romnistereo.model.sweep: the sweep gathers rows of per-camera tables) -------------------
+
+    def fisheye_tables(self, cam: int, features: Tensor, coords: Tensor) -> list[Tensor]:
+        """Camera ``cam``'s tables for the gather: [rows, C] features -> a list of [rows, k_i] tables.
+
+        The first C columns of the first table must be the features themselves. Other columns are per-row linear
+        maps of the features and of ``coords`` ([rows, 2], each row's grid value, see ``SweepTable.coords``), which
+        the bilinear gather then interpolates exactly like the features: e.g. the camera's share of an MLP's first
+        layer. (One wide table gathers faster than several narrow ones: the gather's cost is mostly per row.)
+        """
+        return [features]
+
+    def combine(self, gathered: list[list[Tensor]], columns: Tensor, width: int) -> tuple[Tensor, Tensor]:
+        """Reference and target volumes from the four cameras' gathered tables.
+
+        Args:
+            gathered: per camera (front, right, back, left) its tables of :meth:`fisheye_tables` sampled at
+                q rays x n spheres, each [q, n, k_i].
+            columns: [q] long, the panorama column of each ray; width: the panorama width w.
+
+        Returns:
+            (reference [q, n, C], target [q, n, C]), equal to :meth:`forward` at those points.
+        """
         raise NotImplementedError
 
 
@@ -91,6 +120,7 @@ class Interleaving(VolumeGenerator):
 
     def __init__(self, channels: int | None = None) -> None:
         super().__init__()
+        self.channels = channels
 
     @staticmethod
     def masks(width: int, device: torch.device | None = None) -> tuple[Tensor, Tensor]:
@@ -111,6 +141,17 @@ class Interleaving(VolumeGenerator):
         front, right = self.masks(s_f.shape[3], s_f.device)
         reference = torch.where(front[:, None], s_f, s_b)
         target = torch.where(right[:, None], s_r, s_l)
+        return reference, target
+
+    supports_fused = True
+
+    def combine(self, gathered: list[list[Tensor]], columns: Tensor, width: int) -> tuple[Tensor, Tensor]:
+        _check_volumes(gathered)
+        c = gathered[0][0].shape[-1] if self.channels is None else self.channels
+        s_f, s_r, s_b, s_l = (g[0][..., :c] for g in gathered)
+        front, right = self.masks(width, s_f.device)
+        reference = torch.where(front[columns][:, None, None], s_f, s_b)
+        target = torch.where(right[columns][:, None, None], s_r, s_l)
         return reference, target
 
 
@@ -158,6 +199,50 @@ class OppositeAdaptive(VolumeGenerator):
         target = torch.lerp(s_l, s_r, w_r.to(s_r.dtype))
         return reference, target
 
+    # -- fused form ---------------------------------------------------------------------------------------------
+    # Table of camera cam = [S_cam | P_cam] with P_cam = W1_cam S_cam + W1g_cam (G_cam + 2): the camera's block of
+    # its MLP's first layer (the grid embedding shifted by +2, so that points outside the FoV, whose grid value
+    # is (-2, -2) and whose bag is empty, read exactly their term 0; the bias absorbs the shift).
+
+    supports_fused = True
+
+    def _mlp_and_slot(self, cam: int) -> tuple[PointwiseMLP, int]:
+        if cam in (FRONT, BACK):
+            return self.reference_mapping, 0 if cam == FRONT else 1
+        return self.target_mapping, 0 if cam == RIGHT else 1
+
+    def fisheye_tables(self, cam: int, features: Tensor, coords: Tensor) -> list[Tensor]:
+        mlp, slot = self._mlp_and_slot(cam)
+        c = self.channels
+        w1 = mlp.linear1.weight.flatten(1)
+        proj = features @ w1[:, slot * c : (slot + 1) * c].t()
+        if self.grid_embedding:
+            g0 = 2 * c + 2 * slot
+            proj = torch.addmm(proj, (coords + 2).to(proj.dtype), w1[:, g0 : g0 + 2].t())
+        return [torch.cat([features, proj.to(features.dtype)], dim=-1)]
+
+    def _fused_bias(self, mlp: PointwiseMLP) -> Tensor:
+        bias = mlp.linear1.bias
+        if self.grid_embedding:
+            c = self.channels
+            bias = bias - 2 * mlp.linear1.weight.flatten(1)[:, 2 * c :].sum(1)
+        return bias
+
+    def _blend(self, mlp: PointwiseMLP, first: list[Tensor], second: list[Tensor]) -> Tensor:
+        c = self.channels
+        first, second = first[0], second[0]
+        hidden = torch.add(first[..., c : 2 * c], second[..., c : 2 * c])
+        hidden = hidden.add_(self._fused_bias(mlp).to(hidden.dtype)).relu_()
+        logits = torch.matmul(hidden, mlp.linear2.weight.flatten(1)[0].to(hidden.dtype)).add_(mlp.linear2.bias)
+        # The blending weights are float32 whatever precision the tables are in.
+        weight = torch.sigmoid(logits.float())[..., None]
+        return torch.lerp(second[..., :c], first[..., :c], weight.to(first.dtype))
+
+    def combine(self, gathered: list[list[Tensor]], columns: Tensor, width: int) -> tuple[Tensor, Tensor]:
+        _check_volumes(gathered)
+        s_f, s_r, s_b, s_l = gathered
+        return self._blend(self.reference_mapping, s_f, s_b), self._blend(self.target_mapping, s_r, s_l)
+
 
 class AllWeighting(VolumeGenerator):
     """All-weighting: softmax weights over all four volumes, separately for reference and target.
@@ -199,3 +284,44 @@ class AllWeighting(VolumeGenerator):
     def forward(self, volumes: list[Tensor], grids: Tensor) -> tuple[Tensor, Tensor]:
         w_ref, w_tgt = self.weights(volumes, grids)
         return self._combine(volumes, w_ref), self._combine(volumes, w_tgt)
+
+    # -- fused form: table of camera cam = [S_cam | P_ref,cam | P_tgt,cam] (see OppositeAdaptive) --------------
+
+    supports_fused = True
+
+    def fisheye_tables(self, cam: int, features: Tensor, coords: Tensor) -> list[Tensor]:
+        c = self.channels
+        tables = [features]
+        for mlp in (self.reference_mapping, self.target_mapping):
+            w1 = mlp.linear1.weight.flatten(1)
+            proj = features @ w1[:, cam * c : (cam + 1) * c].t()
+            if self.grid_embedding:
+                g0 = NUM_CAMERAS * c + 2 * cam
+                proj = torch.addmm(proj, (coords + 2).to(proj.dtype), w1[:, g0 : g0 + 2].t())
+            tables.append(proj.to(features.dtype))
+        return [torch.cat(tables, dim=-1)]
+
+    def _fused_bias(self, mlp: PointwiseMLP) -> Tensor:
+        bias = mlp.linear1.bias
+        if self.grid_embedding:
+            bias = bias - 2 * mlp.linear1.weight.flatten(1)[:, NUM_CAMERAS * self.channels :].sum(1)
+        return bias
+
+    def combine(self, gathered: list[list[Tensor]], columns: Tensor, width: int) -> tuple[Tensor, Tensor]:
+        _check_volumes(gathered)
+        c = self.channels
+        tables = [g[0] for g in gathered]
+        vols = [t[..., :c] for t in tables]
+        outs = []
+        for k, mlp in enumerate((self.reference_mapping, self.target_mapping)):
+            lo, hi = (1 + k) * c, (2 + k) * c
+            hidden = tables[0][..., lo:hi] + tables[1][..., lo:hi]
+            hidden = hidden.add_(tables[2][..., lo:hi]).add_(tables[3][..., lo:hi])
+            hidden = hidden.add_(self._fused_bias(mlp).to(hidden.dtype)).relu_()
+            logits = torch.matmul(hidden, mlp.linear2.weight.flatten(1).t().to(hidden.dtype)).add_(mlp.linear2.bias)
+            w = torch.softmax(logits.float(), dim=-1)
+            out = vols[0] * w[..., :1].to(vols[0].dtype)
+            for i in range(1, NUM_CAMERAS):
+                out = torch.addcmul(out, vols[i], w[..., i : i + 1].to(vols[i].dtype))
+            outs.append(out)
+        return outs[0], outs[1]

@@ -11,22 +11,35 @@ N-sample sweep (0..N-1), at full resolution, exactly as the official code.
 from __future__ import annotations
 
 import contextlib
+import math
+import warnings
+from collections import OrderedDict
 from collections.abc import Callable
 from typing import Literal
 
 import torch
+import torch.utils.checkpoint
 from torch import Tensor, nn
 
 from romnistereo.model.context import AdaptiveContext, ContextModule, ZeroContext
 from romnistereo.model.corr import CorrPyramid
 from romnistereo.model.extractor import UnaryExtractor
 from romnistereo.model.generators import OppositeAdaptive, VolumeGenerator
-from romnistereo.model.sweep import NUM_CAMERAS, spherical_sweep
+from romnistereo.model.gradbank import GradientBank
+from romnistereo.model.sweep import NUM_CAMERAS, SweepTable, spherical_sweep, sweep_gather
 from romnistereo.model.update import SeamPadding, UpdateBlock
 from romnistereo.model.upsample import convex_upsample
 
 VolumeGeneratorSpec = VolumeGenerator | Callable[..., VolumeGenerator] | None
 ContextSpec = Literal["adaptive", "zero"] | ContextModule | Callable[..., ContextModule]
+Precision = Literal["fp32", "bf16"]
+PRECISIONS = ("fp32", "bf16")
+#: Values (points x channels) per chunk of the fused sweep -> volume generation -> correlation pass
+#: (inference): large enough that per-op overheads vanish (measured best at 2^18-2^20), small enough that the
+#: chunk temporaries (the four gathered tables, the generator's intermediates) stay a few MB.
+VOLUME_CHUNK_ELEMENTS = 1 << 19
+#: Sweep tables kept per model (one per calibration / grid tensor).
+MAX_SWEEP_TABLES = 4
 
 
 def _autocast(enabled: bool, device: torch.device) -> contextlib.AbstractContextManager:
@@ -64,6 +77,22 @@ class RomniStereo(nn.Module):
             interpolation. Only used when the context is built here (string or factory).
         seam_padding: 'zeros' (official) or 'circular' padding of the panorama's left/right seam in the
             update block's convs and the convex upsampling.
+        precision: 'fp32' (default) or 'bf16': autocast to bfloat16 (CPU or CUDA) for the convs and MLP matmuls
+            of the extractor, volume generator, context and update block, while the sweep's sampling weights, the
+            blending weights, the correlation and its normalisation, the lookups and the recurrent estimate (the
+            depth accumulator) and the upsampling stay float32. Fast only where the hardware has bf16 units
+            (CUDA, or a CPU with AVX512-BF16/AMX); elsewhere oneDNN emulates it slowly and a warning says so.
+            Takes precedence over ``mixed_precision``.
+        checkpoint_updates: in training, recompute each recurrent iteration's update block and the volume stage
+            during the backward pass instead of keeping their activations (``torch.utils.checkpoint``): they are
+            most of the training memory (~2.3 GB of 4.2 GB at paper size, C = 4), for ~20 % more time per step.
+
+    Implementation notes (see BENCHMARKS.md for the measurements): for volume generators with a channels-last
+    form (all three built-in ones) the sweep is a precomputed bilinear gather (:class:`SweepTable`, cached per
+    grid tensor, see :meth:`clear_sweep_cache`) that yields channels-last volumes; in inference the sweep, the
+    volume generation and the correlation run fused in small chunks, so the four spherical volumes and the
+    target volume are never stored; the update block's 3x3 convs use Winograd (NNPACK) on CPU
+    (:mod:`romnistereo.model.fastconv`).
     """
 
     def __init__(
@@ -81,10 +110,18 @@ class RomniStereo(nn.Module):
         context: ContextSpec = "adaptive",
         zero_beyond_last_plane: bool = True,
         seam_padding: SeamPadding = "zeros",
+        precision: Precision = "fp32",
+        checkpoint_updates: bool = False,
     ) -> None:
         super().__init__()
         if seam_padding not in ("zeros", "circular"):
             raise ValueError(f"seam_padding must be 'zeros' or 'circular', got {seam_padding!r}")
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        self.precision = precision
+        self.checkpoint_updates = checkpoint_updates
+        self._sweep_tables: OrderedDict[tuple, tuple[Tensor, int, SweepTable]] = OrderedDict()
+        self._warned_bf16 = False
         self.base_channel = base_channel
         self.use_rgb = use_rgb
         self.encoder_downsample_twice = encoder_downsample_twice
@@ -159,34 +196,60 @@ class RomniStereo(nn.Module):
         b = imgs.shape[0]
         device = imgs.device
         factor = 2**self.num_downsample
+        amp = self._autocast_factory(device)
 
-        with _autocast(self.mixed_precision, device):
+        with amp():
             feats = self.encoder(imgs.flatten(0, 1))
-        feats = feats.float().view(b, NUM_CAMERAS, *feats.shape[1:])
-        volumes = spherical_sweep(feats, grids)
+        feats = feats.float()
+        fused = self.volume_gen.supports_fused and min(feats.shape[-2:]) >= 2
+        if fused:
+            fisheye = feats.view(b, NUM_CAMERAS, *feats.shape[1:])
+            if self.checkpoint_updates and torch.is_grad_enabled() and self.training and feats.requires_grad:
+                reference, corr = torch.utils.checkpoint.checkpoint(self._volumes_fast, fisheye, grids, amp,
+                                                                    use_reentrant=False)
+            else:
+                reference, corr = self._volumes_fast(fisheye, grids, amp)
+            # [B, C, h, w, n] view of the channels-last reference volume; it is the context volume too.
+            context_volume = reference.permute(0, 4, 1, 2, 3)
+            corr_fn = CorrPyramid.from_correlation(corr, num_levels=self.corr_levels, radius=self.corr_radius)
+            del corr
+        else:
+            volumes = spherical_sweep(feats.view(b, NUM_CAMERAS, *feats.shape[1:]), grids)
+            with amp():
+                reference, target = self.volume_gen(volumes, grids)
+            del volumes
+            reference, target = reference.float(), target.float()
+            context_volume = reference
+            corr_fn = CorrPyramid(reference, target, num_levels=self.corr_levels, radius=self.corr_radius)
+            del target
+        del feats
 
-        with _autocast(self.mixed_precision, device):
-            reference, target = self.volume_gen(volumes, grids)
-        del volumes
-        reference, target = reference.float(), target.float()
-        # The context volume is the reference volume itself (no copy).
-        context_volume = reference
-
-        with _autocast(self.mixed_precision, device):
+        with amp():
             net, inp = self.context.initial(context_volume)
-        corr_fn = CorrPyramid(reference, target, num_levels=self.corr_levels, radius=self.corr_radius)
-        del target
+        net = net.float()
 
-        index = reference.new_zeros(b, 1, *reference.shape[2:4])
+        h, w = context_volume.shape[2:4]
+        # Training: the context lookups' gradients go into one buffer (see romnistereo.model.gradbank).
+        bank = None
+        if fused and isinstance(self.context, AdaptiveContext) and reference.requires_grad:
+            bank = GradientBank(reference)
+        index = context_volume.new_zeros(b, 1, h, w, dtype=torch.float32)
         predictions: list[Tensor] = []
         for itr in range(iters):
             index = index.detach()
             corr = corr_fn(index)
             if itr > 0:
-                inp = self.context.lookup(context_volume, index)
+                if bank is not None:
+                    inp = self.context.lookup(context_volume, index, bank=bank)
+                else:
+                    inp = self.context.lookup(context_volume, index)
             skip_mask = test_mode and itr < iters - 1
-            with _autocast(self.mixed_precision, device):
-                net, delta, up_mask = self.update_block(net, inp, corr, index, no_upsample=skip_mask)
+            if self.checkpoint_updates and torch.is_grad_enabled() and self.training:
+                net, delta, up_mask = torch.utils.checkpoint.checkpoint(
+                    self._update, amp, net, inp, corr, index, skip_mask, use_reentrant=False)
+            else:
+                net, delta, up_mask = self._update(amp, net, inp, corr, index, skip_mask)
+            net = net.float()
             index = index + delta.float()
             if up_mask is not None:
                 predictions.append(
@@ -196,3 +259,119 @@ class RomniStereo(nn.Module):
         if test_mode:
             return predictions[-1].clamp(0, self.num_invdepth - 1)
         return predictions
+
+    def _update(self, amp: Callable[[], contextlib.AbstractContextManager], net: Tensor, inp: Tensor, corr: Tensor,
+                index: Tensor, no_upsample: bool) -> tuple[Tensor, Tensor, Tensor | None]:
+        with amp():
+            return self.update_block(net, inp, corr, index, no_upsample=no_upsample)
+
+    # -- precision -------------------------------------------------------------------------------------------
+
+    def _autocast_factory(self, device: torch.device) -> Callable[[], contextlib.AbstractContextManager]:
+        if self.precision == "bf16":
+            if device.type == "cpu" and not self._warned_bf16 and not _native_bf16_cpu():
+                warnings.warn(
+                    "precision='bf16' on a CPU without native bf16 units (AVX512-BF16/AMX): oneDNN emulates it and "
+                    "it is much slower than fp32 here", RuntimeWarning, stacklevel=3)
+                self._warned_bf16 = True
+            return lambda: torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+        return lambda: _autocast(self.mixed_precision, device)
+
+    # -- the fused sweep -> volume generation -> correlation -------------------------------------------------
+
+    def clear_sweep_cache(self) -> None:
+        """Forget the precomputed sweep tables (they are rebuilt on the next forward)."""
+        self._sweep_tables.clear()
+
+    def sweep_table(self, grids: Tensor, feature_size: tuple[int, int]) -> SweepTable:
+        """The :class:`SweepTable` of ``grids`` for feature maps of ``feature_size``, cached.
+
+        The cache holds the grid tensor itself (so its memory cannot be reused by another tensor while cached)
+        and its version counter: an in-place change of the grids, or another grid tensor, builds a new table.
+        """
+        key = (grids.data_ptr(), tuple(grids.shape), tuple(grids.stride()), grids.dtype, grids.device,
+               tuple(int(s) for s in feature_size))
+        entry = self._sweep_tables.get(key)
+        if entry is not None and entry[1] == grids._version:
+            self._sweep_tables.move_to_end(key)
+            return entry[2]
+        table = SweepTable(grids, feature_size)
+        self._sweep_tables[key] = (grids, grids._version, table)
+        while len(self._sweep_tables) > MAX_SWEEP_TABLES:
+            self._sweep_tables.popitem(last=False)
+        return table
+
+    def _volumes_fast(
+        self, feats: Tensor, grids: Tensor, amp: Callable[[], contextlib.AbstractContextManager]
+    ) -> tuple[Tensor, Tensor]:
+        """Sweep + volume generation + correlation on channels-last volumes (see :mod:`romnistereo.model.sweep`).
+
+        Returns (reference [B, h, w, n, C] float32, correlation [B, h, w, n] float32, already / sqrt(C)).
+        """
+        if grids.dim() != 5 or grids.shape[0] != NUM_CAMERAS or grids.shape[-1] != 2:
+            raise ValueError(f"grids must be [4, h, w, n, 2], got {tuple(grids.shape)}")
+        b, cams, c, hf, wf = feats.shape
+        _, h, w, n, _ = grids.shape
+        sweep = self.sweep_table(grids, (hf, wf))
+        gen = self.volume_gen
+        columns = torch.arange(h * w, device=feats.device) % w
+        norm = math.sqrt(c)
+        coords = [sweep.coords(cam) for cam in range(cams)]
+        if torch.is_grad_enabled() and feats.requires_grad:
+            # Training: whole volumes through autograd (the gather's backward is a sparse S^T product).
+            refs, corrs = [], []
+            for bi in range(b):
+                with amp():
+                    tables = [gen.fisheye_tables(cam, sweep.feature_table(feats[bi, cam], cam), coords[cam])
+                              for cam in range(cams)]
+                gathered = [[sweep_gather(t, sweep, cam).view(h * w, n, -1) for t in ts]
+                            for cam, ts in enumerate(tables)]
+                with amp():
+                    ref, tgt = gen.combine(gathered, columns, w)
+                ref, tgt = ref.float(), tgt.float()
+                refs.append(ref)
+                corrs.append(torch.linalg.vecdot(ref, tgt) / norm)
+            return torch.stack(refs).view(b, h, w, n, c), torch.stack(corrs).view(b, h, w, n)
+
+        # Inference: fused in chunks of whole rays; only the reference volume and the correlation are stored.
+        reference = feats.new_empty(b, h * w, n, c)
+        corr = feats.new_empty(b, h * w, n)
+        ones = feats.new_ones(c)
+        rays = max(1, VOLUME_CHUNK_ELEMENTS // (n * c))
+        bounds = sweep.chunk_bounds(rays * n)
+        for bi in range(b):
+            with amp():
+                tables = [[_pad_width(t) for t in gen.fisheye_tables(cam, sweep.feature_table(feats[bi, cam], cam),
+                                                                      coords[cam])]
+                          for cam in range(cams)]
+            for bound in bounds:
+                s, e = bound[0], bound[1]
+                q0, q1 = s // n, e // n
+                gathered = [sweep.gather_many(ts, cam, s, e, (bound[2 + 2 * cam], bound[3 + 2 * cam]))
+                            for cam, ts in enumerate(tables)]
+                gathered = [[g.view(q1 - q0, n, -1) for g in gs] for gs in gathered]
+                with amp():
+                    ref, tgt = gen.combine(gathered, columns[q0:q1], w)
+                reference[bi, q0:q1] = ref
+                # <ref, tgt> over channels as a matrix-vector product (3x faster than a reduction for small C).
+                prod = torch.mul(ref.float(), tgt.float()).view(-1, c)
+                torch.mv(prod, ones, out=corr[bi, q0:q1].view(-1))
+        corr.div_(norm)
+        return reference.view(b, h, w, n, c), corr.view(b, h, w, n)
+
+
+def _pad_width(table: Tensor) -> Tensor:
+    """Zero columns up to a width the gather kernel (fbgemm) runs fast: 8 or 16 for narrower tables (a 4- or
+    12-wide table gathers ~2.5x slower than an 8- or 16-wide one on AVX2, see BENCHMARKS.md)."""
+    width = table.shape[-1]
+    target = 8 if width < 8 else 16 if width < 16 else width
+    if target == width or table.device.type != "cpu":
+        return table
+    return torch.nn.functional.pad(table, (0, target - width))
+
+
+def _native_bf16_cpu() -> bool:
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except Exception:  # noqa: BLE001 - an old or unusual build
+        return False

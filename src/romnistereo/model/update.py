@@ -13,6 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from romnistereo.model import fastconv
+
 SeamPadding = Literal["zeros", "circular"]
 
 
@@ -34,11 +36,18 @@ class PanoConv2d(nn.Conv2d):
 
     def forward(self, x: Tensor) -> Tensor:
         """x: [B, Cin, h, w] -> [B, Cout, h, w]."""
-        if self.seam_padding == "zeros" or self.padding[1] == 0:
-            return super().forward(x)
+        return self.conv_with(x, self.weight, self.bias)
+
+    def conv_with(self, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+        """This conv's padding and seam with another weight/bias (e.g. several convs' weights stacked so that
+        convs sharing an input run as one). 3x3 kernels take the Winograd path of :mod:`fastconv` on CPU."""
         ph, pw = self.padding
-        x = F.pad(x, (pw, pw, 0, 0), mode="circular")
-        return F.conv2d(x, self.weight, self.bias, self.stride, (ph, 0), self.dilation, self.groups)
+        if self.seam_padding == "circular" and pw > 0:
+            x = F.pad(x, (pw, pw, 0, 0), mode="circular")
+            pw = 0
+        if self.kernel_size[0] == 1 and self.kernel_size[1] == 1:
+            return F.conv2d(x, weight, bias, 1, (ph, pw))
+        return fastconv.conv2d(x, weight, bias, (ph, pw))
 
 
 class DepthHead(nn.Module):
@@ -63,12 +72,29 @@ class ConvGRU(nn.Module):
         self.convr = PanoConv2d(hidden_dim + input_dim, hidden_dim, kernel_size, pad, seam_padding)
         self.convq = PanoConv2d(hidden_dim + input_dim, hidden_dim, kernel_size, pad, seam_padding)
 
-    def forward(self, h: Tensor, x: Tensor) -> Tensor:
-        hx = torch.cat([h, x], dim=1)
-        z = torch.sigmoid(self.convz(hx))
-        r = torch.sigmoid(self.convr(hx))
-        q = torch.tanh(self.convq(torch.cat([r * h, x], dim=1)))
-        return (1 - z) * h + z * q
+    def forward(self, h: Tensor, x: Tensor | list[Tensor]) -> Tensor:
+        """``x`` may be given as a list of parts whose channel concatenation is the input (saves a copy)."""
+        parts = list(x) if isinstance(x, (list, tuple)) else [x]
+        hidden = h.shape[1]
+        hx = torch.cat([h, *parts], dim=1)
+        zq, wq = self.convz, self.convq.weight
+        if hidden < fastconv.MIN_OUT_CHANNELS:
+            # Small hidden state (C < 16): convq(cat[r*h, x]) = convq_h(r*h) + convq_x(x), and convq_x reads the
+            # same input as convz and convr, so all three run as one conv (3x fewer passes over the 2C+C+128
+            # input channels; oneDNN is slow with so few outputs per conv), plus a small 2C -> 2C conv.
+            wq_x = torch.cat([torch.zeros_like(wq[:, :hidden]), wq[:, hidden:]], dim=1)
+            out = zq.conv_with(hx, torch.cat([self.convz.weight, self.convr.weight, wq_x]),
+                               torch.cat([self.convz.bias, self.convr.bias, self.convq.bias]))
+            zr = torch.sigmoid(out[:, : 2 * hidden])
+            z, r = zr[:, :hidden], zr[:, hidden:]
+            q = torch.tanh(out[:, 2 * hidden :] + self.convq.conv_with(r * h, wq[:, :hidden], None))
+        else:
+            # convz and convr read the same input: one conv with both weights stacked.
+            zr = torch.sigmoid(zq.conv_with(hx, torch.cat([self.convz.weight, self.convr.weight]),
+                                            torch.cat([self.convz.bias, self.convr.bias])))
+            z, r = zr[:, :hidden], zr[:, hidden:]
+            q = torch.tanh(self.convq(torch.cat([r * h, *parts], dim=1)))
+        return torch.lerp(h, q.to(h.dtype), z.to(h.dtype))  # (1 - z) * h + z * q in one pass
 
 
 class MotionEncoder(nn.Module):
@@ -86,10 +112,15 @@ class MotionEncoder(nn.Module):
         self.conv = PanoConv2d(128, 127, 3, 1, seam_padding)
 
     def forward(self, corr: Tensor, index: Tensor) -> Tensor:
-        cor = F.relu(self.convc2(F.relu(self.convc1(corr))))
-        dep = F.relu(self.convd2(F.relu(self.convd1(index))))
-        out = F.relu(self.conv(torch.cat([cor, dep], dim=1)))
-        return torch.cat([out, index], dim=1)
+        return torch.cat(self.features(corr, index), dim=1)
+
+    def features(self, corr: Tensor, index: Tensor) -> list[Tensor]:
+        """The output as its two parts [127 features, index] (concatenated by :meth:`forward`)."""
+        # In-place ReLUs on fresh conv outputs: conv backward does not need its output, ReLU's uses its own.
+        cor = F.relu(self.convc2(F.relu(self.convc1(corr), inplace=True)), inplace=True)
+        dep = F.relu(self.convd2(F.relu(self.convd1(index), inplace=True)), inplace=True)
+        out = F.relu(self.conv(torch.cat([cor, dep], dim=1)), inplace=True)
+        return [out, index]
 
 
 MOTION_CHANNELS = 128
@@ -134,8 +165,8 @@ class UpdateBlock(nn.Module):
         Returns (new hidden [B, 2C, h, w], delta index [B, 1, h, w], upsampling mask
         [B, 9*factor^2, h, w] scaled by 0.25, or None with ``no_upsample``).
         """
-        motion = self.encoder(corr, index)
-        net = self.gru(net, torch.cat([inp, motion], dim=1))
+        motion = self.encoder.features(corr, index)
+        net = self.gru(net, [inp, *motion])
         delta = self.depth_head(net)
         if no_upsample:
             return net, delta, None

@@ -1,0 +1,97 @@
+"""The kernel measurements behind the model's fast paths (BENCHMARKS.md, "what was tried").
+
+    python benchmarks/kernels.py [--threads 1]
+
+Prints, for this machine: conv rates of the update block's shapes (oneDNN NCHW / NHWC, NNPACK Winograd, bf16),
+the single-output head conv and its 1x1 + shifted-sum form, weight-gradient rates (NCHW vs NHWC), the extractor's
+32-channel conv (NCHW vs NHWC), the bilinear gather (grid_sample vs embedding_bag, by table width) and the copy
+bandwidth. Minimum of several runs of process CPU time (robust on a shared machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+import torch.nn.functional as F
+
+from romnistereo.model.fastconv import single_output_conv2d
+
+
+def best(fn, n: int = 5) -> float:  # noqa: ANN001
+    fn()
+    times = []
+    for _ in range(n):
+        start = time.process_time()
+        fn()
+        times.append(time.process_time() - start)
+    return min(times)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    nnpack = torch._nnpack_available()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, capability "
+          f"{torch.backends.cpu.get_cpu_capability()}, NNPACK {nnpack}, native bf16 "
+          f"{torch.ops.mkldnn._is_mkldnn_bf16_supported()}")
+    with torch.no_grad():
+        print("\n3x3 convs at the update resolution (80x320), GFLOP/s of the direct algorithm's FLOPs:")
+        for cin, cout in ((128, 127), (64, 64), (140, 24), (224, 64), (8, 128)):
+            x = torch.randn(1, cin, 80, 320)
+            w = torch.randn(cout, cin, 3, 3)
+            fl = 2 * cin * cout * 9 * 80 * 320
+            xc, wc = x.contiguous(memory_format=torch.channels_last), w.contiguous(memory_format=torch.channels_last)
+            row = {"oneDNN NCHW": best(lambda: F.conv2d(x, w, padding=1)),
+                   "oneDNN NHWC": best(lambda: F.conv2d(xc, wc, padding=1))}
+            if nnpack:
+                row["NNPACK Winograd"] = best(lambda: torch._nnpack_spatial_convolution(x, w, None, [1, 1], [1, 1]))
+            if cin == 128:
+                xb, wb = xc.bfloat16(), wc.bfloat16()
+                row["bf16 NHWC"] = best(lambda: F.conv2d(xb, wb, padding=1), 2)
+            print(f"  {cin:>3} -> {cout:<3}", ", ".join(f"{k} {fl / v / 1e9:.0f}" for k, v in row.items()))
+        x = torch.randn(1, 128, 80, 320)
+        w = torch.randn(1, 128, 3, 3)
+        print("\nresidual head 128 -> 1 (3x3): oneDNN %.1f ms, 1x1 to 9 taps + shifted sum %.1f ms"
+              % (1e3 * best(lambda: F.conv2d(x, w, padding=1)), 1e3 * best(lambda: single_output_conv2d(x, w, None,
+                                                                                                        (1, 1)))))
+        x = torch.randn(4, 32, 384, 400)
+        w = torch.randn(32, 32, 3, 3)
+        fl = 2 * 32 * 32 * 9 * 4 * 384 * 400
+        xc, wc = x.contiguous(memory_format=torch.channels_last), w.contiguous(memory_format=torch.channels_last)
+        print("extractor 32 -> 32 on 4 x 384x400: NCHW %.0f GFLOP/s, NHWC %.0f GFLOP/s"
+              % (fl / best(lambda: F.conv2d(x, w, padding=1), 3) / 1e9,
+                 fl / best(lambda: F.conv2d(xc, wc, padding=1), 3) / 1e9))
+    print("\nweight gradients (GFLOP/s):")
+    for cin, cout, hw, bs in ((128, 127, (80, 320), 1), (32, 32, (384, 400), 4)):
+        x = torch.randn(bs, cin, *hw)
+        w = torch.randn(cout, cin, 3, 3)
+        g = torch.randn(bs, cout, *hw)
+        fl = 2 * cin * cout * 9 * hw[0] * hw[1] * bs
+        res = []
+        for a, b, c in ((x, w, g), tuple(t.contiguous(memory_format=torch.channels_last) for t in (x, w, g))):
+            res.append(fl / best(lambda: torch.ops.aten.convolution_backward(
+                c, a, b, None, [1, 1], [1, 1], [1, 1], False, [0, 0], 1, [False, True, False]), 3) / 1e9)
+        print(f"  {cin} -> {cout} at {hw}: NCHW {res[0]:.0f}, NHWC {res[1]:.0f}")
+    print("\nbilinear gather of 2.46 M sphere points from a 386x402 table (ns per point):")
+    with torch.no_grad():
+        P, rows = 80 * 320 * 96, 386 * 402
+        grid = torch.rand(1, 1, P, 2) * 2 - 1
+        for width in (4, 8, 12, 16, 32, 64):
+            feats = torch.randn(1, width, 384, 400)
+            table = torch.randn(rows, width)
+            idx = torch.randint(0, rows - 403, (P // 4, 1), dtype=torch.int32) + torch.tensor([0, 1, 402, 403],
+                                                                                                 dtype=torch.int32)
+            wts = torch.rand(P // 4, 4)
+            gs = best(lambda: F.grid_sample(feats, grid[:, :, : P // 4], align_corners=True), 3)
+            eb = best(lambda: F.embedding_bag(idx, table, per_sample_weights=wts, mode="sum"), 3)
+            print(f"  width {width:>2}: grid_sample {gs / (P // 4) * 1e9:.1f}, embedding_bag {eb / (P // 4) * 1e9:.1f}")
+        big = torch.ones(64 << 20)
+        print("\ncopy bandwidth: %.1f GB/s (read + write)" % (2 * big.numel() * 4 / best(lambda: big.clone(), 3) / 1e9))
+
+
+if __name__ == "__main__":
+    main()

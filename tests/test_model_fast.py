@@ -1,0 +1,231 @@
+"""The model's fast paths equal the plain ones: the fused sweep -> volume generation -> correlation (inference and
+training, values and gradients), the shared lookup gradients, the Winograd / single-output convs, bf16 mode."""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import json
+import math
+import os
+import subprocess
+import sys
+from functools import partial
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from romnistereo.model import AllWeighting, CorrPyramid, Interleaving, OppositeAdaptive, RomniStereo
+from romnistereo.model import fastconv
+from romnistereo.model.context import sample_depth_linear
+from romnistereo.model.gradbank import GradientBank
+from romnistereo.model.sweep import SweepTable, spherical_sweep
+
+GENERATORS = {
+    "interleaving": partial(Interleaving),
+    "opposite_adaptive_ge": partial(OppositeAdaptive, grid_embedding=True),
+    "opposite_adaptive": partial(OppositeAdaptive, grid_embedding=False),
+    "all_weighting_ge": partial(AllWeighting, grid_embedding=True),
+    "all_weighting": partial(AllWeighting, grid_embedding=False),
+}
+
+
+def grids_with_edge_cases(seed: int = 0, h: int = 4, w: int = 16, n: int = 8) -> torch.Tensor:
+    """Random grids with points outside the FoV (-2), just outside the image (all corners out but not -2:
+    private rows) and on the image border."""
+    g = torch.Generator().manual_seed(seed)
+    grids = torch.rand(4, h, w, n, 2, generator=g) * 2.4 - 1.3
+    grids[torch.rand(4, h, w, n, generator=g) < 0.2] = -2.0
+    grids[0, 0, 0, 0] = torch.tensor([1.0, 1.0])
+    grids[0, 0, 0, 1] = torch.tensor([-1.0, -1.0])
+    return grids.clamp(-2, 1)
+
+
+def classic_volumes(model: RomniStereo, feats: torch.Tensor, grids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    vols = spherical_sweep(feats, grids)
+    ref, tgt = model.volume_gen(vols, grids)
+    corr = torch.einsum("bchwn,bchwn->bhwn", ref, tgt) / math.sqrt(ref.shape[1])
+    return ref.permute(0, 2, 3, 4, 1), corr
+
+
+@pytest.mark.parametrize("generator", sorted(GENERATORS))
+def test_fused_volumes_equal_the_classic_path(generator: str) -> None:
+    torch.manual_seed(0)
+    model = RomniStereo(base_channel=3, num_invdepth=16, volume_generator=GENERATORS[generator])
+    feats = torch.randn(2, 4, 3, 9, 11)
+    grids = grids_with_edge_cases()
+    amp = model._autocast_factory(feats.device)
+    with torch.no_grad():
+        ref_c, corr_c = classic_volumes(model, feats, grids)
+        ref_f, corr_f = model._volumes_fast(feats, grids, amp)
+    torch.testing.assert_close(ref_f, ref_c, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(corr_f, corr_c, rtol=1e-5, atol=1e-5)
+    # Training path (autograd through the gather's sparse backward): same values and gradients.
+    feats = feats.requires_grad_()
+    ref_c, corr_c = classic_volumes(model, feats, grids)
+    g_ref, g_corr = torch.randn_like(ref_c), torch.randn_like(corr_c)
+    params = [p for p in model.volume_gen.parameters()]
+    grads_c = torch.autograd.grad([ref_c, corr_c], [feats, *params], [g_ref, g_corr])
+    ref_f, corr_f = model._volumes_fast(feats, grids, amp)
+    torch.testing.assert_close(ref_f, ref_c, rtol=1e-5, atol=1e-5)
+    grads_f = torch.autograd.grad([ref_f, corr_f], [feats, *params], [g_ref, g_corr])
+    for a, b in zip(grads_f, grads_c):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+
+
+def test_sweep_table_cache_follows_the_grid_tensor() -> None:
+    model = RomniStereo(base_channel=3, num_invdepth=16)
+    grids = grids_with_edge_cases()
+    a = model.sweep_table(grids, (9, 11))
+    assert model.sweep_table(grids, (9, 11)) is a
+    grids.mul_(0.5)  # in place: a new table
+    b = model.sweep_table(grids, (9, 11))
+    assert b is not a
+    assert model.sweep_table(grids.clone(), (9, 11)) is not b
+    model.clear_sweep_cache()
+    assert model.sweep_table(grids, (9, 11)) is not b
+    with pytest.raises(ValueError):
+        SweepTable(grids, (1, 11))
+
+
+@pytest.mark.parametrize("zero_beyond", [True, False])
+def test_banked_lookups_give_the_same_gradients(zero_beyond: bool) -> None:
+    torch.manual_seed(0)
+    storage = torch.randn(2, 3, 7, 6, 5, requires_grad=True)  # [B, h, w, n, C]
+    volume = storage.permute(0, 4, 1, 2, 3)
+    indices = [torch.rand(2, 1, 3, 7) * 8 - 1 for _ in range(3)]
+    plain = [sample_depth_linear(volume, i, zero_beyond) for i in indices]
+    bank = GradientBank(storage)
+    banked = [sample_depth_linear(volume, i, zero_beyond, bank) for i in indices]
+    for a, b in zip(plain, banked):
+        torch.testing.assert_close(a, b)
+    g1 = torch.autograd.grad(sum((o * o).sum() for o in plain), storage)[0]
+    g2 = torch.autograd.grad(sum((o * o).sum() for o in banked), storage)[0]
+    torch.testing.assert_close(g1, g2)
+    # The correlation pyramid's lookups bank their gradients too.
+    corr = torch.randn(1, 2, 3, 16, requires_grad=True)
+    pyr = CorrPyramid.from_correlation(corr, num_levels=3, radius=2)
+    out = sum((pyr(torch.rand(1, 1, 2, 3) * 20 - 2) ** 2).sum() for _ in range(3))
+    (g3,) = torch.autograd.grad(out, corr)
+    assert torch.isfinite(g3).all() and g3.abs().sum() > 0
+
+
+def test_fast_convs_match_torch() -> None:
+    torch.manual_seed(0)
+    x = torch.randn(1, 16, 48, 64, requires_grad=True)  # 3072 px >= MIN_PIXELS
+    for cout, pad in ((64, (1, 1)), (64, (1, 0)), (1, (1, 1))):
+        w = torch.randn(cout, 16, 3, 3, requires_grad=True)
+        b = torch.randn(cout, requires_grad=True)
+        y = fastconv.conv2d(x, w, b, pad)
+        ref = F.conv2d(x, w, b, padding=pad)
+        scale = ref.abs().max()
+        torch.testing.assert_close(y / scale, ref / scale, rtol=0, atol=5e-5)
+        g = torch.randn_like(ref)
+        got = torch.autograd.grad(y, [x, w, b], g)
+        exp = torch.autograd.grad(ref, [x, w, b], g)
+        for a, e in zip(got, exp):
+            torch.testing.assert_close(a / e.abs().max(), e / e.abs().max(), rtol=0, atol=5e-5)
+    # Switched off: exactly torch's conv.
+    fastconv.set_fast_conv(False)
+    try:
+        w = torch.randn(64, 16, 3, 3)
+        assert torch.equal(fastconv.conv2d(x, w, None, 1), F.conv2d(x, w, None, padding=1))
+    finally:
+        fastconv.set_fast_conv(True)
+
+
+def test_bf16_mode_runs_and_stays_close() -> None:
+    torch.manual_seed(0)
+    fp32 = RomniStereo(base_channel=4, num_invdepth=16, iters=2).eval()
+    bf16 = RomniStereo(base_channel=4, num_invdepth=16, iters=2, precision="bf16").eval()
+    bf16.load_state_dict(fp32.state_dict())
+    imgs = torch.randn(1, 4, 1, 32, 40)
+    grids = grids_with_edge_cases()
+    with torch.no_grad(), pytest.warns(RuntimeWarning) if not torch.ops.mkldnn._is_mkldnn_bf16_supported() \
+            else contextlib.nullcontext():
+        a = fp32(imgs, grids, test_mode=True)
+        b = bf16(imgs, grids, test_mode=True)
+    assert b.dtype == torch.float32 and torch.isfinite(b).all()
+    assert (a - b).abs().mean() < 0.5  # inverse-depth index units, N = 16
+    with pytest.raises(ValueError):
+        RomniStereo(base_channel=4, precision="fp16")  # type: ignore[arg-type]
+
+
+def test_checkpointed_updates_give_the_same_gradients() -> None:
+    torch.manual_seed(0)
+    a = RomniStereo(base_channel=4, num_invdepth=16, iters=2)
+    b = RomniStereo(base_channel=4, num_invdepth=16, iters=2, checkpoint_updates=True)
+    b.load_state_dict(a.state_dict())
+    imgs, grids = torch.randn(1, 4, 1, 32, 40), grids_with_edge_cases()
+    la = sum(p.square().mean() for p in a(imgs, grids))
+    lb = sum(p.square().mean() for p in b(imgs, grids))
+    torch.testing.assert_close(la, lb)
+    la.backward()
+    lb.backward()
+    for (name, pa), pb in zip(a.named_parameters(), b.parameters()):
+        torch.testing.assert_close(pa.grad, pb.grad, rtol=1e-4, atol=1e-5, msg=name)
+
+
+@pytest.fixture
+def official_network(monkeypatch: pytest.MonkeyPatch):  # noqa: ANN201
+    repo = os.environ.get("ROMNI_REFERENCE_REPO")
+    if not repo or not (Path(repo) / "module" / "network.py").is_file():
+        pytest.skip("set ROMNI_REFERENCE_REPO to a checkout of HalleyJiang/RomniStereo to compare with it")
+    for dep in ("easydict", "scipy", "matplotlib", "yaml"):
+        pytest.importorskip(dep)
+    before = set(sys.modules)
+    monkeypatch.syspath_prepend(repo)
+    for name in ("module", "utils"):
+        monkeypatch.delitem(sys.modules, name, raising=False)
+    yield importlib.import_module("module.network").ROmniStereo
+    for name in set(sys.modules) - before:
+        if name.split(".")[0] in ("module", "utils"):
+            del sys.modules[name]
+
+
+def test_fast_paths_match_official_at_a_larger_size(official_network: type) -> None:
+    """At an update resolution where Winograd and the single-output conv are active (32 x 64 >= MIN_PIXELS),
+    the test-mode prediction stays within the model tolerance of the official network."""
+    from easydict import EasyDict
+
+    from romnistereo.model import official_to_ours
+
+    torch.manual_seed(0)
+    n_full, h, w = 32, 32, 64
+    opts = EasyDict(base_channel=4, use_rgb=False, encoder_downsample_twice=False, num_downsample=1, corr_levels=4,
+                    corr_radius=4, num_invdepth=n_full, mixed_precision=False, fix_bn=False)
+    official = official_network(opts)
+    g = torch.Generator().manual_seed(2)
+    with torch.no_grad():
+        for m in official.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.copy_(torch.rand(m.running_mean.shape, generator=g) - 0.5)
+                m.running_var.copy_(torch.rand(m.running_var.shape, generator=g) + 0.5)
+        official.update_block.depth_head.conv2.weight.mul_(20.0)
+    official.eval()
+    ours = RomniStereo(base_channel=4, num_invdepth=n_full, iters=12).eval()
+    ours.load_state_dict(official_to_ours(official.state_dict()), strict=True)
+    imgs = torch.randn(1, 4, 1, 128, 160, generator=torch.Generator().manual_seed(4))
+    grids = grids_with_edge_cases(3, h, w, n_full // 2)
+    assert h * w >= fastconv.MIN_PIXELS
+    with torch.no_grad():
+        expected = official([imgs[:, i] for i in range(4)], list(grids), 12, test_mode=True)
+        got = ours(imgs, grids, 12, test_mode=True)
+    diff = (got - expected).abs()
+    assert diff.mean() <= 1e-4 and diff.max() <= 1e-2, (diff.mean().item(), diff.max().item())
+
+
+def test_bench_json_layout(tmp_path: Path) -> None:
+    """romni-bench's JSON: one entry per case, keyed by its name (tiny case, no timing assertions)."""
+    out = tmp_path / "bench.json"
+    env = dict(os.environ, ROMNI_CACHE_DIR=str(tmp_path / "cache"))
+    proc = subprocess.run([sys.executable, "-m", "romnistereo.apps.bench", "--size", "synthetic", "--cases",
+                           "sweep_grid", "--repeats", "1", "--json", str(out)], capture_output=True, text=True,
+                          env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    data = json.loads(out.read_text())
+    assert list(data) == ["sweep_grid"]
+    entry = data["sweep_grid"]
+    assert entry["case"] == "sweep_grid" and entry["ours_s"] > 0 and "machine" in entry
