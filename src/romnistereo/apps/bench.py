@@ -793,6 +793,10 @@ def run_case(case: str, args: argparse.Namespace, env: dict[str, str], workdir: 
         if not os.path.exists(weights):
             write_weights(weights, c, SIZES[args.size].num_invdepth, (args.weights or {}).get(c), args.seed)
         spec = dict(base, job="timing", weights_path=weights, stages=args.stages, floors=args.floors)
+        if precision == "bf16" and args.device == "cpu" and not _native_bf16():
+            # oneDNN emulates bf16 without AVX512-BF16/AMX (~3 GFLOP/s): one timed run is all that fits.
+            spec.update(repeats=1, warmup=1, stages=False)
+            entry["note"] = "bf16 emulated on this CPU (no AVX512-BF16/AMX): 1 timed run; slower than fp32 here"
         entry.update(_spawn(spec, env, args.timeout))
         if not args.no_memory and "error" not in entry:
             for impl in ("ours", "ref") if args.reference_repo else ("ours",):
