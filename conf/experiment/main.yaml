@@ -7,6 +7,8 @@ module:
   lr: 2.0e-3                 # a short CPU budget learns faster at a higher peak rate than the paper's 5e-4
 trainer:
   max_epochs: 8
-  max_time: "00:00:07:30"    # guard: stop training in time for the test phase on a slower machine
+  max_time: "00:00:07:00"    # guard: stop training in time for the test phase on a slower machine
+data:
+  max_test_frames: 12        # per test set: bounds the test phase (~1 s a frame on 2 idle cores)
   val_check_interval: null
   check_val_every_n_epoch: 2
