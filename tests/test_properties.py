@@ -94,11 +94,8 @@ def test_config_parser_round_trips_and_rejects_damage(tmp_path: Path, data: st.D
     assert str(path) in str(err.value)
 
 
-@FAST
-@given(st.binary(max_size=64), st.integers(0, 10_000), st.sampled_from(["truncate", "flip", "garbage"]))
-def test_fuzz_image_reader(tmp_path: Path, junk: bytes, pos: int, how: str) -> None:
-    path = tmp_path / "img.png"
-    write_image(path, np.random.default_rng(0).integers(0, 256, (20, 24, 3), dtype=np.uint8))
+def corrupt(path: Path, junk: bytes, pos: int, how: str) -> None:
+    """Damage a file in place: truncate it at ``pos``, overwrite bytes at ``pos`` with ``junk``, or replace it."""
     raw = bytearray(path.read_bytes())
     if how == "truncate":
         raw = raw[: pos % len(raw)]
@@ -108,6 +105,14 @@ def test_fuzz_image_reader(tmp_path: Path, junk: bytes, pos: int, how: str) -> N
     else:
         raw = bytearray(junk)
     path.write_bytes(bytes(raw))
+
+
+@FAST
+@given(st.binary(max_size=64), st.integers(0, 10_000), st.sampled_from(["truncate", "flip", "garbage"]))
+def test_fuzz_image_reader(tmp_path: Path, junk: bytes, pos: int, how: str) -> None:
+    path = tmp_path / "img.png"
+    write_image(path, np.random.default_rng(0).integers(0, 256, (20, 24, 3), dtype=np.uint8))
+    corrupt(path, junk, pos, how)
     # Either a clean read of the expected size, or a DataFileError naming the file; never another exception.
     try:
         img = read_image(path, expected_size=(20, 24))
@@ -122,15 +127,7 @@ def test_fuzz_image_reader(tmp_path: Path, junk: bytes, pos: int, how: str) -> N
 def test_fuzz_gt_reader(tmp_path: Path, junk: bytes, pos: int, how: str) -> None:
     path = tmp_path / "gt.tiff"
     write_invdepth(path, np.random.default_rng(0).uniform(0, 2, (16, 32)).astype(np.float32))
-    raw = bytearray(path.read_bytes())
-    if how == "truncate":
-        raw = raw[: pos % len(raw)]
-    elif how == "flip":
-        i = pos % len(raw)
-        raw[i : i + len(junk)] = junk
-    else:
-        raw = bytearray(junk)
-    path.write_bytes(bytes(raw))
+    corrupt(path, junk, pos, how)
     try:
         inv = read_invdepth(path)
     except DataFileError as err:
