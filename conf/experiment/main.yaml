@@ -8,7 +8,7 @@ module:
 trainer:
   max_epochs: 8
   max_time: "00:00:07:00"    # guard: stop training in time for the test phase on a slower machine
-data:
-  max_test_frames: 12        # per test set: bounds the test phase (~1 s a frame on 2 idle cores)
   val_check_interval: null
   check_val_every_n_epoch: 2
+data:
+  max_test_frames: 12        # per test set: bounds the test phase (~1 s a frame on 2 idle cores)
