@@ -741,13 +741,9 @@ def _spawn(spec: dict[str, Any], env: dict[str, str], timeout: float | None) -> 
 def machine_info() -> dict[str, Any]:
     import torch
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
-    except OSError:
-        pass
-    info = {"cpu": cpu, "cores": os.cpu_count(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
+    from romnistereo.training.module import cpu_model_name
+
+    info = {"cpu": cpu_model_name(), "cores": os.cpu_count(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
             "python": platform.python_version(), "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available()
             else None, "mkldnn_bf16": _native_bf16(), "capability": _cpu_capability()}
     try:

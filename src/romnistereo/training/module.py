@@ -25,13 +25,18 @@ def describe_device(device: torch.device) -> str:
     """A human-readable name of the machine a timing was taken on (GPU model, or CPU and core count)."""
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
+    return f"{cpu_model_name()}, {torch.get_num_threads()} threads"
+
+
+def cpu_model_name() -> str:
+    """The CPU's model name (from /proc/cpuinfo on Linux, else what ``platform`` knows)."""
     name = platform.processor() or platform.machine()
     try:
         with open("/proc/cpuinfo") as f:
             name = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), name)
     except OSError:
         pass
-    return f"{name}, {torch.get_num_threads()} threads"
+    return name
 
 
 def constant_prediction(gt: Tensor, valid: Tensor) -> Tensor:
