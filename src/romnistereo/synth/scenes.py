@@ -8,9 +8,11 @@ only primitives around the rig (room walls, the background sphere) face it from 
 
 Presets (minimum depth written as ``config.omnimvs_sweep_min_depth``):
 
-* ``omnithings`` (1.0 m): 48-80 random textured spheres, ellipsoids, oriented boxes and cylinders of varied size in
-  every direction, their nearest points uniform in inverse depth from 1.0 m to ~0.55 R, inside a textured background
-  sphere of radius R in 16-32 m, so every pixel has a finite depth (as in OmniThings).
+* ``omnithings`` (1.0 m): random textured spheres, ellipsoids, oriented boxes and cylinders, one per cell of a
+  jittered ~24 deg grid of directions over latitudes +-52 deg (50 cells, 85 % of them filled) plus a few
+  above and below, their nearest points uniform in inverse depth from 1.0 m to ~0.55 R, inside a textured background
+  sphere of radius R in 16-32 m, so every pixel has a finite depth (as in OmniThings). Each object stays within its
+  cell as seen from the rig centre, so objects fill most of the panorama but seldom hide one another.
 * ``omnihouse`` (1.0 m): a room (floor, ceiling, four walls as planes) 4-10 m wide with cabinets, tables on legs,
   beds/sofas, pillars, pictures and doors on the walls, lamps.
 * ``sunny``, ``cloudy``, ``sunset`` (1.65 m, the urban rig's own value): one street family (road plane 1.8-2.3 m
@@ -318,7 +320,7 @@ def rotate_primitive(prim: Primitive, rot: np.ndarray) -> Primitive:
 
 def _random_object(rng: np.random.Generator, center: np.ndarray, bound: float, distance: float) -> Primitive:
     """A random sphere/ellipsoid/box/cylinder centred at ``center`` whose bounding sphere has radius ``bound``."""
-    mat = random_material(rng, distance)
+    mat = random_material(rng, distance / OBJECT_TEXTURE_ZOOM, contrast=(1.0, 1.5), mosaic_p=0.9, stripes_p=0.4)
     rot = _random_rotation(rng)
     kind = rng.choice(4, p=[0.22, 0.2, 0.36, 0.22])
     if kind == 0:
@@ -333,31 +335,69 @@ def _random_object(rng: np.random.Generator, center: np.ndarray, bound: float, d
     return Cylinder(_vec(center), _mat(rot), float(bound * math.cos(angle)), float(bound * math.sin(angle)), mat)
 
 
+#: Angular pitch (rad) of the omnithings layout's direction cells; an object fits inside its cell.
+OMNITHINGS_CELL = 0.42
+#: An object spans ~20 px, less than one base period of a material made for its distance: the omnithings
+#: textures are this many times finer, so that every object (and the background) carries matchable detail.
+OBJECT_TEXTURE_ZOOM = 4.0
+#: Latitude (rad) up to which the cells tile the sphere densely; beyond it only a few objects are placed.
+OMNITHINGS_BAND = 0.9
+
+
+def _cell_directions(rng: np.random.Generator) -> list[tuple[np.ndarray, float]]:
+    """Jittered cell centres (unit direction, angular half-size of the cell in rad) tiling the band +-OMNITHINGS_BAND.
+
+    Rows of latitude at the cell pitch, each with a random azimuth offset and as many cells as fit at its latitude.
+    """
+    cells = []
+    rows = round(2 * OMNITHINGS_BAND / OMNITHINGS_CELL)
+    for r in range(rows):
+        lat = -OMNITHINGS_BAND + (r + 0.5) * (2 * OMNITHINGS_BAND / rows)
+        count = max(1, int(2 * math.pi * math.cos(lat) / OMNITHINGS_CELL))
+        offset = rng.uniform(0.0, 2 * math.pi)
+        for c in range(count):
+            az = offset + 2 * math.pi * c / count
+            d = np.array([math.cos(lat) * math.sin(az), math.sin(lat), math.cos(lat) * math.cos(az)])
+            cells.append((d, 0.5 * OMNITHINGS_CELL))
+    return cells
+
+
 def _omnithings_geometry(rng: np.random.Generator, min_depth: float) -> list[Primitive]:
     radius = float(rng.uniform(16.0, 32.0))
     bg_center = rng.normal(size=3) * 0.8
     inner = radius - float(np.linalg.norm(bg_center))  # distance to the background from the rig centre, at least
     bg = EnclosingSphere(
-        _vec(bg_center), radius, random_material(rng, radius, contrast=(0.8, 1.3), mosaic_p=0.6, stripes_p=0.2)
+        _vec(bg_center), radius,
+        random_material(rng, radius / OBJECT_TEXTURE_ZOOM, contrast=(1.0, 1.5), mosaic_p=0.9, stripes_p=0.2),
     )
     prims: list[Primitive] = [bg]
     near = min_depth * DEPTH_MARGIN
     far = 0.55 * inner
-    # Dense enough that objects, not the far background, fill most of the +-45 deg band the network sees, as in
-    # OmniThings: otherwise a constant far prediction is nearly right and training learns little stereo.
-    for _ in range(int(rng.integers(48, 81))):
+    # One object per direction cell, each within its cell as seen from the rig centre: objects cover most of the
+    # +-45 deg band the network sees (as in OmniThings, so a constant prediction is far off) but seldom stand in
+    # front of one another, so most pixels are seen by every camera that looks their way (stacked random objects
+    # occlude so much that a short CPU training learns no stereo from them).
+    cells = _cell_directions(rng)
+    for direction, half in cells:
+        if rng.uniform() < 0.15:  # some cells show the background
+            continue
         # Uniform in inverse depth: every part of the sweep's index range gets objects.
         d_near = 1.0 / rng.uniform(1.0 / far, 1.0 / near)
-        bound = d_near * rng.uniform(0.15, 0.6)
+        jitter = _unit(direction + rng.normal(size=3) * 0.15 * half)
+        # The bounding sphere a little wider than the cell: the solids inside it fill much less than it.
+        ang = half * rng.uniform(1.0, 1.4)
+        bound = d_near * math.sin(ang) / max(1.0 - math.sin(ang), 1e-3)
         bound = min(bound, 0.45 * (inner - 0.5 - d_near))
-        direction = _random_direction(rng)
-        if rng.uniform() < 0.75:  # mostly within the panorama's latitude band
-            lat = rng.uniform(-0.8, 0.8)
-            horizontal = direction * np.array([1.0, 0.0, 1.0])
-            horizontal /= max(float(np.linalg.norm(horizontal)), 1e-9)
-            direction = horizontal * math.cos(lat) + np.array([0.0, math.sin(lat), 0.0])
-        center = direction * (d_near + bound)
+        center = jitter * (d_near + bound)
         prims.append(_random_object(rng, center, bound, d_near + bound))
+    # A few objects above and below the band, seen by the fisheyes beyond the panorama's +-45 deg.
+    for _ in range(int(rng.integers(4, 9))):
+        direction = _random_direction(rng)
+        d_near = 1.0 / rng.uniform(1.0 / far, 1.0 / near)
+        bound = min(d_near * rng.uniform(0.15, 0.5), 0.45 * (inner - 0.5 - d_near))
+        if abs(direction[1]) < math.sin(OMNITHINGS_BAND):
+            continue
+        prims.append(_random_object(rng, direction * (d_near + bound), bound, d_near + bound))
     return prims
 
 
