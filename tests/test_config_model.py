@@ -112,7 +112,8 @@ def test_unknown_choice_lists_options(hydra_conf: None) -> None:
 def test_train_config_selects_this_model(hydra_conf: None) -> None:
     overrides = ["model/volume_generator=interleaving", "model/context=zero"]
     try:
-        cfg = compose(config_name="train", overrides=overrides)
+        # experiment=pretrain: the default experiment (the CPU main job) sets model.iters for its budget.
+        cfg = compose(config_name="train", overrides=[*overrides, "experiment=pretrain"])
     except MissingConfigException as err:
         if "model/" in str(err).split("\n")[0]:
             raise
