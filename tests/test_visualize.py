@@ -335,3 +335,24 @@ def test_visualization_callback_in_a_real_validation(tmp_path: Path, monkeypatch
     img = read_image(tmp_path / "run" / "vis" / "epoch000_tiny.png")
     # montage 96x128 rescaled to the 3 panels' height 48 -> 48x64, then prediction / GT / error at 16x64
     assert img.shape == (3 * equi[0], 64 + equi[1], 3)
+
+
+def test_visualization_callback_logs_to_offline_wandb(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The default logger is wandb offline: its image logging needs Pillow, a core dependency for that reason
+    (without it the first validation of `romni-train` crashed in a plain `pip install -e .`)."""
+    from lightning.pytorch.loggers import WandbLogger
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    logger = WandbLogger(project="romni-test", save_dir=str(tmp_path), offline=True)
+    trainer = SimpleNamespace(sanity_checking=False, is_global_zero=True, current_epoch=0, global_step=3,
+                              default_root_dir=str(tmp_path / "run"), loggers=[logger])
+    module = FakeModule()
+    cb = VisualizationCallback(every_n_epochs=1, max_images=1)
+    cb.on_validation_batch_end(trainer, module, None, fake_batch(), 0, 0)
+    cb.on_validation_epoch_end(trainer, module)
+    logger.experiment.finish()
+    expected = read_image(tmp_path / "run" / "vis" / "epoch000_tiny.png")
+    logged = [p for p in (tmp_path / "wandb").rglob("*.png") if "media" in p.parts]
+    assert len(logged) == 1, logged
+    assert np.array_equal(read_image(logged[0]), expected)
