@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -13,9 +14,9 @@ from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 
 from romnistereo.apps.common import register_resolvers
-
 from romnistereo.data.io import write_image, write_invdepth
 from romnistereo.geometry import OcamCamera, Rig
+from romnistereo.model import AllWeighting, Interleaving, OppositeAdaptive
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "omnimvs_samples"
 CONF = Path(__file__).resolve().parents[1] / "conf"
@@ -25,6 +26,16 @@ TINY_IMG = (24, 32)
 TINY_EQUI = (8, 32)
 TINY_N = 16
 TINY_MIN_DEPTH = 0.5
+
+
+# Factories as Hydra's _partial_ builds them: the model calls them with channels=C.
+GENERATORS = {
+    "interleaving": partial(Interleaving),
+    "opposite_adaptive_ge": partial(OppositeAdaptive, grid_embedding=True),
+    "opposite_adaptive": partial(OppositeAdaptive, grid_embedding=False),
+    "all_weighting_ge": partial(AllWeighting, grid_embedding=True),
+    "all_weighting": partial(AllWeighting, grid_embedding=False),
+}
 
 
 def tiny_camera(cam_id: int, pose: list[float], img_size: tuple[int, int] = TINY_IMG, f: float | None = None) -> OcamCamera:

@@ -10,26 +10,17 @@ import math
 import os
 import subprocess
 import sys
-from functools import partial
 from pathlib import Path
 
 import pytest
 import torch
 import torch.nn.functional as F
+from conftest import GENERATORS
 
-from romnistereo.model import AllWeighting, CorrPyramid, Interleaving, OppositeAdaptive, RomniStereo
-from romnistereo.model import fastconv
+from romnistereo.model import CorrPyramid, RomniStereo, fastconv
 from romnistereo.model.context import sample_depth_linear
 from romnistereo.model.gradbank import GradientBank
 from romnistereo.model.sweep import SweepTable, spherical_sweep
-
-GENERATORS = {
-    "interleaving": partial(Interleaving),
-    "opposite_adaptive_ge": partial(OppositeAdaptive, grid_embedding=True),
-    "opposite_adaptive": partial(OppositeAdaptive, grid_embedding=False),
-    "all_weighting_ge": partial(AllWeighting, grid_embedding=True),
-    "all_weighting": partial(AllWeighting, grid_embedding=False),
-}
 
 
 def grids_with_edge_cases(seed: int = 0, h: int = 4, w: int = 16, n: int = 8) -> torch.Tensor:

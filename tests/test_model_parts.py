@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import math
-from functools import partial
 
 import pytest
 import torch
 import torch.nn.functional as F
+from conftest import GENERATORS
 
 from romnistereo.model import (
     AdaptiveContext,
@@ -40,15 +40,6 @@ def make_grids(seed: int = 0, h: int = H, w: int = W, n: int = N_HALF) -> torch.
 def make_images(seed: int = 0, channels: int = CIN) -> torch.Tensor:
     return torch.randn(B, 4, channels, H_IMG, W_IMG, generator=torch.Generator().manual_seed(seed))
 
-
-# Factories as Hydra's _partial_ builds them: the model calls them with channels=C.
-GENERATORS = {
-    "interleaving": partial(Interleaving),
-    "opposite_adaptive_ge": partial(OppositeAdaptive, grid_embedding=True),
-    "opposite_adaptive": partial(OppositeAdaptive, grid_embedding=False),
-    "all_weighting_ge": partial(AllWeighting, grid_embedding=True),
-    "all_weighting": partial(AllWeighting, grid_embedding=False),
-}
 
 
 @pytest.mark.parametrize("context", ["adaptive", "zero"])
