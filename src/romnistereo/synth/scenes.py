@@ -9,8 +9,8 @@ only primitives around the rig (room walls, the background sphere) face it from 
 Presets (minimum depth written as ``config.omnimvs_sweep_min_depth``):
 
 * ``omnithings`` (1.0 m): random textured spheres, ellipsoids, oriented boxes and cylinders, one per cell of a
-  jittered ~24 deg grid of directions over latitudes +-52 deg (50 cells, 85 % of them filled) plus a few
-  above and below, their nearest points uniform in inverse depth from 1.0 m to ~0.55 R, inside a textured background
+  jittered ~24 deg grid of directions over latitudes +-52 deg (50 cells, 85 % of them filled) plus about one
+  above or below, their nearest points uniform in inverse depth from 1.0 m to ~0.55 R, inside a textured background
   sphere of radius R in 16-32 m, so every pixel has a finite depth (as in OmniThings). Each object stays within its
   cell as seen from the rig centre, so objects fill most of the panorama but seldom hide one another.
 * ``omnihouse`` (1.0 m): a room (floor, ceiling, four walls as planes) 4-10 m wide with cabinets, tables on legs,
@@ -344,8 +344,8 @@ OBJECT_TEXTURE_ZOOM = 4.0
 OMNITHINGS_BAND = 0.9
 
 
-def _cell_directions(rng: np.random.Generator) -> list[tuple[np.ndarray, float]]:
-    """Jittered cell centres (unit direction, angular half-size of the cell in rad) tiling the band +-OMNITHINGS_BAND.
+def _cell_directions(rng: np.random.Generator) -> list[np.ndarray]:
+    """Jittered-offset cell centres (unit directions) tiling the band +-OMNITHINGS_BAND, OMNITHINGS_CELL apart.
 
     Rows of latitude at the cell pitch, each with a random azimuth offset and as many cells as fit at its latitude.
     """
@@ -357,8 +357,7 @@ def _cell_directions(rng: np.random.Generator) -> list[tuple[np.ndarray, float]]
         offset = rng.uniform(0.0, 2 * math.pi)
         for c in range(count):
             az = offset + 2 * math.pi * c / count
-            d = np.array([math.cos(lat) * math.sin(az), math.sin(lat), math.cos(lat) * math.cos(az)])
-            cells.append((d, 0.5 * OMNITHINGS_CELL))
+            cells.append(np.array([math.cos(lat) * math.sin(az), math.sin(lat), math.cos(lat) * math.cos(az)]))
     return cells
 
 
@@ -377,8 +376,8 @@ def _omnithings_geometry(rng: np.random.Generator, min_depth: float) -> list[Pri
     # +-45 deg band the network sees (as in OmniThings, so a constant prediction is far off) but seldom stand in
     # front of one another, so most pixels are seen by every camera that looks their way (stacked random objects
     # occlude so much that a short CPU training learns no stereo from them).
-    cells = _cell_directions(rng)
-    for direction, half in cells:
+    half = 0.5 * OMNITHINGS_CELL  # angular half-size of a cell (rad)
+    for direction in _cell_directions(rng):
         if rng.uniform() < 0.15:  # some cells show the background
             continue
         # Uniform in inverse depth: every part of the sweep's index range gets objects.
@@ -390,7 +389,8 @@ def _omnithings_geometry(rng: np.random.Generator, min_depth: float) -> list[Pri
         bound = min(bound, 0.45 * (inner - 0.5 - d_near))
         center = jitter * (d_near + bound)
         prims.append(_random_object(rng, center, bound, d_near + bound))
-    # A few objects above and below the band, seen by the fisheyes beyond the panorama's +-45 deg.
+    # Objects above and below the band, seen by the fisheyes beyond the panorama's +-45 deg: 4-8 random
+    # directions, of which those inside the band are dropped (about one object per scene is kept).
     for _ in range(int(rng.integers(4, 9))):
         direction = _random_direction(rng)
         d_near = 1.0 / rng.uniform(1.0 / far, 1.0 / near)
