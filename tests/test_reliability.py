@@ -144,7 +144,8 @@ def test_init_from_another_architecture_names_the_keys(tiny_dataset: Callable[..
     from romnistereo.model.official import CheckpointMismatchError
 
     root = tiny_dataset().parent
-    parent = train_app.run(compose_train(root, tmp_path / "c4", "trainer.max_epochs=1", "test=false"))
+    parent = train_app.run(compose_train(root, tmp_path / "c4", "trainer.max_epochs=1", "test=false",
+                                       "model.base_channel=4"))
     with pytest.raises(CheckpointMismatchError, match=r"mis-shaped keys .*encoder") as err:
         train_app.run(compose_train(root, tmp_path / "c8", f"init_from={parent}", "model.base_channel=8"))
     assert str(parent / "checkpoints" / "last.ckpt") in str(err.value)

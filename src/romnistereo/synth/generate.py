@@ -33,7 +33,7 @@ from romnistereo.synth.render import RigRenderer
 from romnistereo.synth.scenes import PRESETS, make_scene
 
 #: Recorded in ``synthetic.generator_version``; bump whenever a change alters any written byte.
-GENERATOR_VERSION = "1.2"
+GENERATOR_VERSION = "1.3"
 #: Default image scale: 768x800 -> 192x200, the CPU training size.
 DEFAULT_SCALE = 0.25
 #: Name of the calibration embedded in the package (the real urban rig of the Sunny/Cloudy/Sunset datasets).

@@ -9,7 +9,7 @@ only primitives around the rig (room walls, the background sphere) face it from 
 Presets (minimum depth written as ``config.omnimvs_sweep_min_depth``):
 
 * ``omnithings`` (1.0 m): random textured spheres, ellipsoids, oriented boxes and cylinders, one per cell of a
-  jittered ~24 deg grid of directions over latitudes +-52 deg (50 cells, 85 % of them filled) plus about one
+  jittered ~46 deg grid of directions over latitudes +-52 deg (14 cells, 85 % of them filled) plus about one
   above or below, their nearest points uniform in inverse depth from 1.0 m to ~0.55 R, inside a textured background
   sphere of radius R in 16-32 m, so every pixel has a finite depth (as in OmniThings). Each object stays within its
   cell as seen from the rig centre, so objects fill most of the panorama but seldom hide one another.
@@ -335,11 +335,17 @@ def _random_object(rng: np.random.Generator, center: np.ndarray, bound: float, d
     return Cylinder(_vec(center), _mat(rot), float(bound * math.cos(angle)), float(bound * math.sin(angle)), mat)
 
 
-#: Angular pitch (rad) of the omnithings layout's direction cells; an object fits inside its cell.
-OMNITHINGS_CELL = 0.42
-#: An object spans ~20 px, less than one base period of a material made for its distance: the omnithings
-#: textures are this many times finer, so that every object (and the background) carries matchable detail.
-OBJECT_TEXTURE_ZOOM = 4.0
+#: Angular pitch (rad, ~46 deg) of the omnithings layout's direction cells; an object fits inside its cell. Objects
+#: this large span ~16 px of the main job's 32x128 panorama: with the ~24 deg cells of generator 1.2 they spanned
+#: ~7 px, boundaries held much of the error (a perfect 16x64 estimate upsampled scored 0.29 of the constant
+#: predictor) and a 6-minute CPU training learned no stereo from them.
+OMNITHINGS_CELL = 0.8
+#: An object spans about one base period of a material made for its distance: its texture is this many times finer,
+#: so that it carries matchable detail down to the 1/8 scale (4x finer faded out there under the band limit).
+OBJECT_TEXTURE_ZOOM = 2.0
+#: The same for the background sphere, whose gaps between objects are larger than an object: with textures made
+#: for its own distance it stays textured at the 1/8 scale (4x finer left it blank there, so it matched nowhere).
+BACKGROUND_TEXTURE_ZOOM = 1.0
 #: Latitude (rad) up to which the cells tile the sphere densely; beyond it only a few objects are placed.
 OMNITHINGS_BAND = 0.9
 
@@ -367,7 +373,7 @@ def _omnithings_geometry(rng: np.random.Generator, min_depth: float) -> list[Pri
     inner = radius - float(np.linalg.norm(bg_center))  # distance to the background from the rig centre, at least
     bg = EnclosingSphere(
         _vec(bg_center), radius,
-        random_material(rng, radius / OBJECT_TEXTURE_ZOOM, contrast=(1.0, 1.5), mosaic_p=0.9, stripes_p=0.2),
+        random_material(rng, radius / BACKGROUND_TEXTURE_ZOOM, contrast=(1.0, 1.5), mosaic_p=0.9, stripes_p=0.2),
     )
     prims: list[Primitive] = [bg]
     near = min_depth * DEPTH_MARGIN
