@@ -64,12 +64,13 @@ def test_nonfinite_loss_names_step_and_frames(tiny_dataset: Callable[..., Path])
 
 def test_fit_checkpoint_eval_reproduces_metrics(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
     root = tiny_dataset().parent
-    run_dir = train_app.run(compose_train(root, tmp_path / "run"))
+    cfg = compose_train(root, tmp_path / "run", "model.base_channel=3")
+    run_dir = train_app.run(cfg)
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert set(metrics) == {"tiny"} and set(metrics["tiny"]) == {">1", ">3", ">5", "MAE", "RMS"}
     assert (run_dir / "checkpoints" / "last.ckpt").is_file()
     saved = yaml.safe_load((run_dir / "config.yaml").read_text())
-    assert saved["model"]["base_channel"] == 4 and saved["data"]["train_sets"] == ["tiny"]
+    assert saved["model"]["base_channel"] == 3 and saved["data"]["train_sets"] == ["tiny"]  # the overrides
     assert (run_dir / "csv" / "metrics.csv").is_file()
 
     # Test the saved checkpoint again with a fresh module and trainer: the same numbers.
