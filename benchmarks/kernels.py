@@ -3,7 +3,7 @@
     python benchmarks/kernels.py [--threads 1]
 
 Prints, for this machine: conv rates of the update block's shapes (oneDNN NCHW / NHWC, NNPACK Winograd, bf16),
-the single-output head conv and its 1x1 + shifted-sum form, weight-gradient rates (NCHW vs NHWC), the extractor's
+the single-output head conv and its 1x1 + shifted-sum form, weight-gradient rates (NCHW vs NHWC, batch 1 vs 12), the extractor's
 32-channel conv (NCHW vs NHWC), the bilinear gather (grid_sample vs embedding_bag, by table width) and the copy
 bandwidth. Minimum of several runs of process CPU time (robust on a shared machine).
 """
@@ -65,8 +65,9 @@ def main() -> None:
         print("extractor 32 -> 32 on 4 x 384x400: NCHW %.0f GFLOP/s, NHWC %.0f GFLOP/s"
               % (fl / best(lambda: F.conv2d(x, w, padding=1), 3) / 1e9,
                  fl / best(lambda: F.conv2d(xc, wc, padding=1), 3) / 1e9))
+    # Batch 12 = the 12 recurrent iterations' weight gradients in one call (would deferring them pay?).
     print("\nweight gradients (GFLOP/s):")
-    for cin, cout, hw, bs in ((128, 127, (80, 320), 1), (32, 32, (384, 400), 4)):
+    for cin, cout, hw, bs in ((128, 127, (80, 320), 1), (128, 127, (80, 320), 12), (32, 32, (384, 400), 4)):
         x = torch.randn(bs, cin, *hw)
         w = torch.randn(cout, cin, 3, 3)
         g = torch.randn(bs, cout, *hw)
@@ -75,7 +76,7 @@ def main() -> None:
         for a, b, c in ((x, w, g), tuple(t.contiguous(memory_format=torch.channels_last) for t in (x, w, g))):
             res.append(fl / best(lambda: torch.ops.aten.convolution_backward(
                 c, a, b, None, [1, 1], [1, 1], [1, 1], False, [0, 0], 1, [False, True, False]), 3) / 1e9)
-        print(f"  {cin} -> {cout} at {hw}: NCHW {res[0]:.0f}, NHWC {res[1]:.0f}")
+        print(f"  {cin} -> {cout} at {hw}, batch {bs}: NCHW {res[0]:.0f}, NHWC {res[1]:.0f}")
     print("\nbilinear gather of 2.46 M sphere points from a 386x402 table (ns per point):")
     with torch.no_grad():
         P, rows = 80 * 320 * 96, 386 * 402
