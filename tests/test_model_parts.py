@@ -41,7 +41,6 @@ def make_images(seed: int = 0, channels: int = CIN) -> torch.Tensor:
     return torch.randn(B, 4, channels, H_IMG, W_IMG, generator=torch.Generator().manual_seed(seed))
 
 
-
 @pytest.mark.parametrize("context", ["adaptive", "zero"])
 @pytest.mark.parametrize("generator", sorted(GENERATORS))
 def test_every_combination_trains(generator: str, context: str) -> None:
