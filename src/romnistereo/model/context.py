@@ -128,7 +128,9 @@ class AdaptiveContext(ContextModule):
         self.state_conv = ConvBNReLU(channels, hidden_channels, 1, padding=0, relu=False)
 
     def initial(self, context_volume: Tensor) -> tuple[Tensor, Tensor]:
-        context = context_volume[..., 0]
+        # Contiguous (NCHW): a channels-last volume's plane would hand its layout to the hidden state, and from there
+        # to every update-block conv, whose weight gradients are ~3x slower on channels-last inputs.
+        context = context_volume[..., 0].contiguous()
         return torch.tanh(self.state_conv(context)), torch.relu(context)
 
     def lookup(self, context_volume: Tensor, index: Tensor, bank: GradientBank | None = None) -> Tensor:

@@ -102,6 +102,20 @@ class VolumeGenerator(nn.Module):
         raise NotImplementedError
 
 
+def split_columns(table: Tensor, sizes: list[int]) -> list[Tensor]:
+    """The leading column groups of ``table`` [..., K] of widths ``sizes`` (any remaining columns are dropped).
+
+    One ``split`` instead of several slices: the backward pass then concatenates the parts' gradients once,
+    where each slice's backward would fill a zero tensor of the whole table and the sum add them (at paper size
+    ~0.5 s of a training step at C = 4).
+    """
+    rest = table.shape[-1] - sum(sizes)
+    if rest < 0:
+        raise ValueError(f"a table of {table.shape[-1]} columns has no column groups {sizes}")
+    parts = list(torch.split(table, [*sizes, rest], dim=-1))
+    return parts[: len(sizes)]
+
+
 def _check_volumes(volumes: list[Tensor]) -> None:
     if len(volumes) != NUM_CAMERAS:
         raise ValueError(f"expected {NUM_CAMERAS} spherical volumes, got {len(volumes)}")
@@ -148,7 +162,7 @@ class Interleaving(VolumeGenerator):
     def combine(self, gathered: list[list[Tensor]], columns: Tensor, width: int) -> tuple[Tensor, Tensor]:
         _check_volumes(gathered)
         c = gathered[0][0].shape[-1] if self.channels is None else self.channels
-        s_f, s_r, s_b, s_l = (g[0][..., :c] for g in gathered)
+        s_f, s_r, s_b, s_l = (split_columns(g[0], [c])[0] for g in gathered)
         front, right = self.masks(width, s_f.device)
         reference = torch.where(front[columns][:, None, None], s_f, s_b)
         target = torch.where(right[columns][:, None, None], s_r, s_l)
@@ -230,13 +244,13 @@ class OppositeAdaptive(VolumeGenerator):
 
     def _blend(self, mlp: PointwiseMLP, first: list[Tensor], second: list[Tensor]) -> Tensor:
         c = self.channels
-        first, second = first[0], second[0]
-        hidden = torch.add(first[..., c : 2 * c], second[..., c : 2 * c])
+        (first_vol, first_proj), (second_vol, second_proj) = (split_columns(t[0], [c, c]) for t in (first, second))
+        hidden = torch.add(first_proj, second_proj)
         hidden = hidden.add_(self._fused_bias(mlp).to(hidden.dtype)).relu_()
         logits = torch.matmul(hidden, mlp.linear2.weight.flatten(1)[0].to(hidden.dtype)).add_(mlp.linear2.bias)
         # The blending weights are float32 whatever precision the tables are in.
         weight = torch.sigmoid(logits.float())[..., None]
-        return torch.lerp(second[..., :c], first[..., :c], weight.to(first.dtype))
+        return torch.lerp(second_vol, first_vol, weight.to(first_vol.dtype))
 
     def combine(self, gathered: list[list[Tensor]], columns: Tensor, width: int) -> tuple[Tensor, Tensor]:
         _check_volumes(gathered)
@@ -310,13 +324,12 @@ class AllWeighting(VolumeGenerator):
     def combine(self, gathered: list[list[Tensor]], columns: Tensor, width: int) -> tuple[Tensor, Tensor]:
         _check_volumes(gathered)
         c = self.channels
-        tables = [g[0] for g in gathered]
-        vols = [t[..., :c] for t in tables]
+        parts = [split_columns(g[0], [c, c, c]) for g in gathered]  # [S_cam, P_ref,cam, P_tgt,cam] per camera
+        vols = [p[0] for p in parts]
         outs = []
         for k, mlp in enumerate((self.reference_mapping, self.target_mapping)):
-            lo, hi = (1 + k) * c, (2 + k) * c
-            hidden = tables[0][..., lo:hi] + tables[1][..., lo:hi]
-            hidden = hidden.add_(tables[2][..., lo:hi]).add_(tables[3][..., lo:hi])
+            hidden = parts[0][1 + k] + parts[1][1 + k]
+            hidden = hidden.add_(parts[2][1 + k]).add_(parts[3][1 + k])
             hidden = hidden.add_(self._fused_bias(mlp).to(hidden.dtype)).relu_()
             logits = torch.matmul(hidden, mlp.linear2.weight.flatten(1).t().to(hidden.dtype)).add_(mlp.linear2.bias)
             w = torch.softmax(logits.float(), dim=-1)

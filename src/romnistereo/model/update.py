@@ -85,14 +85,15 @@ class ConvGRU(nn.Module):
             wq_x = torch.cat([torch.zeros_like(wq[:, :hidden]), wq[:, hidden:]], dim=1)
             out = zq.conv_with(hx, torch.cat([self.convz.weight, self.convr.weight, wq_x]),
                                torch.cat([self.convz.bias, self.convr.bias, self.convq.bias]))
-            zr = torch.sigmoid(out[:, : 2 * hidden])
-            z, r = zr[:, :hidden], zr[:, hidden:]
-            q = torch.tanh(out[:, 2 * hidden :] + self.convq.conv_with(r * h, wq[:, :hidden], None))
+            # split (not slices): its backward is one concatenation instead of zero-filled full-size gradients.
+            zr, qx = torch.split(out, [2 * hidden, hidden], dim=1)
+            z, r = torch.split(torch.sigmoid(zr), hidden, dim=1)
+            q = torch.tanh(qx + self.convq.conv_with(r * h, wq[:, :hidden], None))
         else:
             # convz and convr read the same input: one conv with both weights stacked.
             zr = torch.sigmoid(zq.conv_with(hx, torch.cat([self.convz.weight, self.convr.weight]),
                                             torch.cat([self.convz.bias, self.convr.bias])))
-            z, r = zr[:, :hidden], zr[:, hidden:]
+            z, r = torch.split(zr, hidden, dim=1)
             q = torch.tanh(self.convq(torch.cat([r * h, *parts], dim=1)))
         return torch.lerp(h, q.to(h.dtype), z.to(h.dtype))  # (1 - z) * h + z * q in one pass
 
