@@ -10,9 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-
-#: From this many channels the CPU extractor runs channels-last.
-CHANNELS_LAST_MIN_CHANNELS = 16
+from romnistereo.model import fastconv
 
 
 class ConvBNReLU(nn.Module):
@@ -47,7 +45,7 @@ class ConvBNReLU(nn.Module):
         """
         conv, bn = self.conv, self.bn
         if bn is not None and bn.training:
-            x = bn(conv(x))
+            x = bn(self._conv(x, conv.weight, conv.bias))
             if residual is not None:
                 x = x + residual
             return F.relu(x) if self.use_relu else x
@@ -56,10 +54,22 @@ class ConvBNReLU(nn.Module):
             scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
             weight = weight * scale[:, None, None, None]
             bias = (bias - bn.running_mean) * scale + bn.bias
-        x = F.conv2d(x, weight, bias, conv.stride, conv.padding, conv.dilation, conv.groups)
+        x = self._conv(x, weight, bias)
         if residual is not None:
             x = x.add_(residual)
         return x.relu_() if self.use_relu else x
+
+    @property
+    def winograd_eligible(self) -> bool:
+        """A 3x3, stride-1, undilated conv: :func:`fastconv.conv2d` may run it as a Winograd conv."""
+        c = self.conv
+        return c.kernel_size == (3, 3) and c.stride == (1, 1) and c.dilation == (1, 1) and c.groups == 1
+
+    def _conv(self, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+        c = self.conv
+        if self.winograd_eligible:
+            return fastconv.conv2d(x, weight, bias, c.padding)
+        return F.conv2d(x, weight, bias, c.stride, c.padding, c.dilation, c.groups)
 
 
 class UnaryExtractor(nn.Module):
@@ -105,14 +115,33 @@ class UnaryExtractor(nn.Module):
         if not self.use_rgb:
             # Grey input: sum over the input channels, exactly as the official extractor.
             images = images.sum(dim=1, keepdim=True)
-        x = self.layers[0](images)
-        if x.device.type == "cpu" and x.shape[1] >= CHANNELS_LAST_MIN_CHANNELS and not (
-            torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in self.parameters()))
+        if images.device.type == "cpu" and not (
+            torch.is_grad_enabled() and (images.requires_grad or any(p.requires_grad for p in self.parameters()))
         ):
-            # Inference: oneDNN's channels-last 3x3 kernels are ~25 % faster from 16 channels on; the output is also
-            # the layout the sweep's gather tables want. Not in training: their weight gradients are 2x slower
-            # than NCHW's (BENCHMARKS.md).
-            x = x.contiguous(memory_format=torch.channels_last)
+            return self._forward_cpu_inference(images)
+        x = self.layers[0](images)
         for i in range(1, 17, 2):
             x = self.layers[i + 1](self.layers[i](x), residual=x)
         return self.layers[17](x)
+
+    def _forward_cpu_inference(self, images: Tensor) -> Tensor:
+        """CPU inference, one image at a time (its feature maps then stay in the caches: 10-20 % faster from
+        C = 8 on). Layout: where the 3x3 convs take the Winograd path (C >= 32), NCHW for them and channels-last
+        for the dilated ones; otherwise channels-last throughout (oneDNN's channels-last 3x3 kernels are 12-35 %
+        faster from 4 channels on). Returns channels-last [N, C, Hf, Wf], the layout the sweep tables want.
+        Not in training: channels-last weight gradients are 2x slower than NCHW's (BENCHMARKS.md)."""
+        out = images.new_empty(0)
+        for n in range(images.shape[0]):
+            x = self.layers[0](images[n : n + 1])
+            winograd = fastconv.would_use_winograd(x, self.layers[1].conv.weight)
+            if not winograd:
+                x = x.contiguous(memory_format=torch.channels_last)
+            for i in range(1, 17, 2):
+                if winograd and not self.layers[i].winograd_eligible:
+                    x = x.contiguous(memory_format=torch.channels_last)
+                x = self.layers[i + 1](self.layers[i](x), residual=x)
+            x = self.layers[17](x)
+            if n == 0:
+                out = x.new_empty((images.shape[0], *x.shape[1:])).contiguous(memory_format=torch.channels_last)
+            out[n : n + 1] = x
+        return out

@@ -66,9 +66,9 @@ def _disable(err: Exception) -> None:
 #: Feature maps with fewer pixels (batch x h x w) stay on torch's default path: the absolute gain there is below
 #: a millisecond per conv, and small inputs (unit tests, comparisons) keep oneDNN's rounding.
 MIN_PIXELS = 2048
-#: Convs with fewer output channels stay on the default path: NNPACK gains little there (measured), and these are
-#: the GRU gates, where Winograd's extra rounding would go straight into the recurrent state.
-MIN_OUT_CHANNELS = 32
+#: Convs with fewer output channels stay on the default path: NNPACK gains nothing there (16 -> 16 at 80x320:
+#: 2.4 vs 2.2 ms), while from 24 outputs on it does (C = 4's fused GRU gates, 140 -> 24: 17.9 vs 24.7 ms).
+MIN_OUT_CHANNELS = 24
 
 
 def _fast_allowed(x: Tensor, weight: Tensor) -> bool:
@@ -138,6 +138,13 @@ def single_output_conv2d(x: Tensor, weight: Tensor, bias: Tensor | None, padding
     return out
 
 
+def would_use_winograd(x: Tensor, weight: Tensor) -> bool:
+    """Whether :func:`conv2d` runs a 3x3 conv of ``weight`` [Cout, Cin, 3, 3] on ``x`` [B, Cin, h, w] as a Winograd
+    (NNPACK) conv, which wants NCHW inputs (callers choose their layout by it)."""
+    return (tuple(weight.shape[-2:]) == (3, 3) and weight.shape[0] >= MIN_OUT_CHANNELS and _fast_allowed(x, weight)
+            and winograd_enabled())
+
+
 def conv2d(x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, int] | int) -> Tensor:
     """``F.conv2d(x, weight, bias, stride=1, padding=padding)`` (no dilation, one group), Winograd where possible.
 
@@ -148,8 +155,7 @@ def conv2d(x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, i
         kh, kw = weight.shape[-2:]
         if weight.shape[0] == 1 and kh * kw > 1:
             return single_output_conv2d(x, weight, bias, pad)
-        if (kh, kw) == (3, 3) and weight.shape[0] >= MIN_OUT_CHANNELS and pad[0] <= 2 and pad[1] <= 2 \
-                and winograd_enabled():
+        if pad[0] <= 2 and pad[1] <= 2 and would_use_winograd(x, weight):
             try:
                 if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad
                                                 or (bias is not None and bias.requires_grad)):

@@ -62,6 +62,10 @@ class DepthHead(nn.Module):
         return self.conv2(torch.relu(self.conv1(x)))
 
 
+#: Largest hidden state (2C) for which the GRU runs its three gates as one conv (see :meth:`ConvGRU.forward`).
+FUSED_GATES_MAX_HIDDEN = 64
+
+
 class ConvGRU(nn.Module):
     """Convolutional GRU: h [B, hidden, h, w], x [B, input, h, w] -> new h [B, hidden, h, w]."""
 
@@ -78,10 +82,11 @@ class ConvGRU(nn.Module):
         hidden = h.shape[1]
         hx = torch.cat([h, *parts], dim=1)
         zq, wq = self.convz, self.convq.weight
-        if hidden < fastconv.MIN_OUT_CHANNELS:
-            # Small hidden state (C < 16): convq(cat[r*h, x]) = convq_h(r*h) + convq_x(x), and convq_x reads the
-            # same input as convz and convr, so all three run as one conv (3x fewer passes over the 2C+C+128
-            # input channels; oneDNN is slow with so few outputs per conv), plus a small 2C -> 2C conv.
+        if hidden <= FUSED_GATES_MAX_HIDDEN:
+            # convq(cat[r*h, x]) = convq_h(r*h) + convq_x(x), and convq_x reads the same input as convz and convr,
+            # so all three run as one conv (one pass over the 2C+C+128 input channels instead of three, no second
+            # concatenation), plus a small 2C -> 2C conv. The zero block it adds costs more than it saves from
+            # 2C = 128 on (C = 32: 131 -> 118 ms per iteration; C = 64: 278 -> 288 ms).
             wq_x = torch.cat([torch.zeros_like(wq[:, :hidden]), wq[:, hidden:]], dim=1)
             out = zq.conv_with(hx, torch.cat([self.convz.weight, self.convr.weight, wq_x]),
                                torch.cat([self.convz.bias, self.convr.bias, self.convq.bias]))
