@@ -66,6 +66,48 @@ def test_fused_volumes_equal_the_classic_path(generator: str) -> None:
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("generator", sorted(GENERATORS))
+def test_fused_volumes_in_many_chunks(generator: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Chunks of 5 rays (the last one ragged) give the volumes of one pass."""
+    import romnistereo.model.romnistereo as model_module
+
+    torch.manual_seed(0)
+    model = RomniStereo(base_channel=3, num_invdepth=16, volume_generator=GENERATORS[generator])
+    feats, grids = torch.randn(1, 4, 3, 9, 11), grids_with_edge_cases()
+    amp = model._autocast_factory(feats.device)
+    with torch.no_grad():
+        ref_c, corr_c = classic_volumes(model, feats, grids)
+        monkeypatch.setattr(model_module, "VOLUME_CHUNK_ELEMENTS", 1)
+        monkeypatch.setattr(model_module, "VOLUME_CHUNK_MIN_RAYS", 5)
+        model._sweep_tables.clear()
+        ref_f, corr_f = model._volumes_fast(feats, grids, amp)
+    torch.testing.assert_close(ref_f, ref_c, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(corr_f, corr_c, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("generator", sorted(GENERATORS))
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_combine_writes_the_reference_into_a_given_buffer(generator: str, dtype: torch.dtype) -> None:
+    """``reference_out`` (always float32 in the model) receives the reference, also from bf16 tables."""
+    torch.manual_seed(0)
+    gen = RomniStereo(base_channel=3, num_invdepth=16, volume_generator=GENERATORS[generator]).volume_gen
+    q, n, w = 5, 4, 16
+    feats = [torch.randn(20, 3) for _ in range(4)]
+    coords = torch.rand(20, 2) * 2 - 1
+    rows = torch.randint(0, 20, (q * n,))
+    with torch.no_grad():
+        gathered = [[t[rows].view(q, n, -1).to(dtype) for t in gen.fisheye_tables(cam, feats[cam], coords)]
+                    for cam in range(4)]
+        columns = torch.arange(q) * 3 % w
+        ref, tgt = gen.combine(gathered, columns, w)
+        out = torch.full((q, n, 3), float("nan"))
+        ref_o, tgt_o = gen.combine(gathered, columns, w, reference_out=out)
+    assert ref_o is out
+    tol = 1e-6 if dtype == torch.float32 else 2e-2
+    torch.testing.assert_close(out, ref.float(), rtol=tol, atol=tol)
+    torch.testing.assert_close(tgt_o, tgt)
+
+
 def test_sweep_table_cache_follows_the_grid_tensor() -> None:
     model = RomniStereo(base_channel=3, num_invdepth=16)
     grids = grids_with_edge_cases()

@@ -67,7 +67,8 @@ class ConvBNReLU(nn.Module):
 
     def _conv(self, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
         c = self.conv
-        if self.winograd_eligible:
+        # Winograd (NNPACK) takes NCHW only; a channels-last input stays on oneDNN rather than pay a conversion.
+        if self.winograd_eligible and x.is_contiguous():
             return fastconv.conv2d(x, weight, bias, c.padding)
         return F.conv2d(x, weight, bias, c.stride, c.padding, c.dilation, c.groups)
 
@@ -142,6 +143,7 @@ class UnaryExtractor(nn.Module):
                 x = self.layers[i + 1](self.layers[i](x), residual=x)
             x = self.layers[17](x)
             if n == 0:
-                out = x.new_empty((images.shape[0], *x.shape[1:])).contiguous(memory_format=torch.channels_last)
+                out = torch.empty((images.shape[0], *x.shape[1:]), dtype=x.dtype, device=x.device,
+                                  memory_format=torch.channels_last)
             out[n : n + 1] = x
         return out

@@ -12,6 +12,8 @@ Camera order everywhere is front, right, back, left (cam1..cam4).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor, nn
 
@@ -88,13 +90,16 @@ class VolumeGenerator(nn.Module):
         """
         return [features]
 
-    def combine(self, gathered: list[list[Tensor]], columns: Tensor, width: int) -> tuple[Tensor, Tensor]:
+    def combine(self, gathered: list[list[Tensor]], columns: Tensor, width: int,
+                reference_out: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Reference and target volumes from the four cameras' gathered tables.
 
         Args:
             gathered: per camera (front, right, back, left) its tables of :meth:`fisheye_tables` sampled at
                 q rays x n spheres, each [q, n, k_i].
             columns: [q] long, the panorama column of each ray; width: the panorama width w.
+            reference_out: optional [q, n, C] buffer the reference is written into (and returned as), which
+                spares the caller a copy of it into its volume.
 
         Returns:
             (reference [q, n, C], target [q, n, C]), equal to :meth:`forward` at those points.
@@ -114,6 +119,15 @@ def split_columns(table: Tensor, sizes: list[int]) -> list[Tensor]:
         raise ValueError(f"a table of {table.shape[-1]} columns has no column groups {sizes}")
     parts = list(torch.split(table, [*sizes, rest], dim=-1))
     return parts[: len(sizes)]
+
+
+def _store(out: Tensor | None, op: Callable[..., Tensor], *args: Tensor) -> Tensor:
+    """``op(*args)``, written into ``out`` if given (with ``out=`` where the dtypes agree, else copied)."""
+    if out is None:
+        return op(*args)
+    if out.dtype == torch.result_type(*args[-2:]):
+        return op(*args, out=out)
+    return out.copy_(op(*args))
 
 
 def _check_volumes(volumes: list[Tensor]) -> None:
@@ -159,12 +173,13 @@ class Interleaving(VolumeGenerator):
 
     supports_fused = True
 
-    def combine(self, gathered: list[list[Tensor]], columns: Tensor, width: int) -> tuple[Tensor, Tensor]:
+    def combine(self, gathered: list[list[Tensor]], columns: Tensor, width: int,
+                reference_out: Tensor | None = None) -> tuple[Tensor, Tensor]:
         _check_volumes(gathered)
         c = gathered[0][0].shape[-1] if self.channels is None else self.channels
         s_f, s_r, s_b, s_l = (split_columns(g[0], [c])[0] for g in gathered)
         front, right = self.masks(width, s_f.device)
-        reference = torch.where(front[columns][:, None, None], s_f, s_b)
+        reference = _store(reference_out, torch.where, front[columns][:, None, None], s_f, s_b)
         target = torch.where(right[columns][:, None, None], s_r, s_l)
         return reference, target
 
@@ -242,7 +257,7 @@ class OppositeAdaptive(VolumeGenerator):
             bias = bias - 2 * mlp.linear1.weight.flatten(1)[:, 2 * c :].sum(1)
         return bias
 
-    def _blend(self, mlp: PointwiseMLP, first: list[Tensor], second: list[Tensor]) -> Tensor:
+    def _blend(self, mlp: PointwiseMLP, first: list[Tensor], second: list[Tensor], out: Tensor | None = None) -> Tensor:
         c = self.channels
         (first_vol, first_proj), (second_vol, second_proj) = (split_columns(t[0], [c, c]) for t in (first, second))
         hidden = torch.add(first_proj, second_proj)
@@ -250,12 +265,14 @@ class OppositeAdaptive(VolumeGenerator):
         logits = torch.matmul(hidden, mlp.linear2.weight.flatten(1)[0].to(hidden.dtype)).add_(mlp.linear2.bias)
         # The blending weights are float32 whatever precision the tables are in.
         weight = torch.sigmoid(logits.float())[..., None]
-        return torch.lerp(second_vol, first_vol, weight.to(first_vol.dtype))
+        return _store(out, torch.lerp, second_vol, first_vol, weight.to(first_vol.dtype))
 
-    def combine(self, gathered: list[list[Tensor]], columns: Tensor, width: int) -> tuple[Tensor, Tensor]:
+    def combine(self, gathered: list[list[Tensor]], columns: Tensor, width: int,
+                reference_out: Tensor | None = None) -> tuple[Tensor, Tensor]:
         _check_volumes(gathered)
         s_f, s_r, s_b, s_l = gathered
-        return self._blend(self.reference_mapping, s_f, s_b), self._blend(self.target_mapping, s_r, s_l)
+        return (self._blend(self.reference_mapping, s_f, s_b, reference_out),
+                self._blend(self.target_mapping, s_r, s_l))
 
 
 class AllWeighting(VolumeGenerator):
@@ -321,7 +338,8 @@ class AllWeighting(VolumeGenerator):
             bias = bias - 2 * mlp.linear1.weight.flatten(1)[:, NUM_CAMERAS * self.channels :].sum(1)
         return bias
 
-    def combine(self, gathered: list[list[Tensor]], columns: Tensor, width: int) -> tuple[Tensor, Tensor]:
+    def combine(self, gathered: list[list[Tensor]], columns: Tensor, width: int,
+                reference_out: Tensor | None = None) -> tuple[Tensor, Tensor]:
         _check_volumes(gathered)
         c = self.channels
         parts = [split_columns(g[0], [c, c, c]) for g in gathered]  # [S_cam, P_ref,cam, P_tgt,cam] per camera
@@ -333,8 +351,8 @@ class AllWeighting(VolumeGenerator):
             hidden = hidden.add_(self._fused_bias(mlp).to(hidden.dtype)).relu_()
             logits = torch.matmul(hidden, mlp.linear2.weight.flatten(1).t().to(hidden.dtype)).add_(mlp.linear2.bias)
             w = torch.softmax(logits.float(), dim=-1)
-            out = vols[0] * w[..., :1].to(vols[0].dtype)
+            out = _store(reference_out if k == 0 else None, torch.mul, vols[0], w[..., :1].to(vols[0].dtype))
             for i in range(1, NUM_CAMERAS):
-                out = torch.addcmul(out, vols[i], w[..., i : i + 1].to(vols[i].dtype))
+                out = out.addcmul_(vols[i], w[..., i : i + 1].to(vols[i].dtype))
             outs.append(out)
         return outs[0], outs[1]

@@ -38,6 +38,9 @@ PRECISIONS = ("fp32", "bf16")
 #: (inference): large enough that per-op overheads vanish (measured best at 2^18-2^20), small enough that the
 #: chunk temporaries (the four gathered tables, the generator's intermediates) stay a few MB.
 VOLUME_CHUNK_ELEMENTS = 1 << 19
+#: ... but at least this many rays per chunk: each chunk costs ~25 small ops per camera, which at C = 32 (170 rays
+#: a chunk of 2^19) took ~15 % of the pass (paper size: 1.50 -> 1.30 s with 512 rays).
+VOLUME_CHUNK_MIN_RAYS = 512
 #: Sweep tables kept per model (one per calibration / grid tensor).
 MAX_SWEEP_TABLES = 4
 
@@ -337,7 +340,7 @@ class RomniStereo(nn.Module):
         reference = feats.new_empty(b, h * w, n, c)
         corr = feats.new_empty(b, h * w, n)
         ones = feats.new_ones(c)
-        rays = max(1, VOLUME_CHUNK_ELEMENTS // (n * c))
+        rays = max(VOLUME_CHUNK_MIN_RAYS, VOLUME_CHUNK_ELEMENTS // (n * c))
         bounds = sweep.chunk_bounds(rays * n)
         for bi in range(b):
             with amp():
@@ -351,8 +354,7 @@ class RomniStereo(nn.Module):
                             for cam, ts in enumerate(tables)]
                 gathered = [[g.view(q1 - q0, n, -1) for g in gs] for gs in gathered]
                 with amp():
-                    ref, tgt = gen.combine(gathered, columns[q0:q1], w)
-                reference[bi, q0:q1] = ref
+                    ref, tgt = gen.combine(gathered, columns[q0:q1], w, reference_out=reference[bi, q0:q1])
                 # <ref, tgt> over channels as a matrix-vector product (3x faster than a reduction for small C).
                 prod = torch.mul(ref.float(), tgt.float()).view(-1, c)
                 torch.mv(prod, ones, out=corr[bi, q0:q1].view(-1))
