@@ -169,6 +169,44 @@ def test_fast_convs_match_torch() -> None:
         fastconv.set_fast_conv(True)
 
 
+@pytest.mark.parametrize("pad", [(1, 1), (1, 0), (0, 2)])
+def test_winograd_weight_gradient_matches_the_direct_one(pad: tuple[int, int]) -> None:
+    """Batch 2, sizes that are no multiple of the 6x6 tiles, asymmetric padding: against a float64 reference."""
+    torch.manual_seed(0)
+    x = torch.randn(2, 48, 13, 29)
+    ho, wo = 13 + 2 * pad[0] - 2, 29 + 2 * pad[1] - 2
+    grad = torch.randn(2, 50, ho, wo)
+    exp = torch.ops.aten.convolution_backward(
+        grad.double(), x.double(), torch.zeros(50, 48, 3, 3, dtype=torch.float64), None, [1, 1], list(pad), [1, 1],
+        False, [0, 0], 1, [False, True, False])[1]
+    got = fastconv.winograd_weight_grad(x, grad, pad)
+    assert got.shape == (50, 48, 3, 3) and got.dtype == torch.float32 and got.is_contiguous()
+    scale = exp.abs().max()
+    torch.testing.assert_close(got.double() / scale, exp / scale, rtol=0, atol=5e-5)
+
+
+def test_winograd_conv_takes_the_winograd_weight_gradient(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A conv with >= WINOGRAD_WGRAD_MIN_CHANNELS channels each way gets its weight gradient from the Winograd
+    product, equal to torch's; a narrower one does not call it."""
+    if not fastconv.winograd_enabled():
+        pytest.skip("NNPACK unavailable")
+    calls = []
+    real = fastconv.winograd_weight_grad
+    monkeypatch.setattr(fastconv, "winograd_weight_grad", lambda *a: calls.append(a[0].shape) or real(*a))
+    torch.manual_seed(0)
+    for cin, expect_calls in ((48, 1), (16, 0)):
+        calls.clear()
+        x = torch.randn(1, cin, 48, 64, requires_grad=True)
+        w = torch.randn(48, cin, 3, 3, requires_grad=True)
+        b = torch.randn(48, requires_grad=True)
+        g = torch.randn(1, 48, 48, 64)
+        got = torch.autograd.grad(fastconv.conv2d(x, w, b, 1), [x, w, b], g)
+        exp = torch.autograd.grad(F.conv2d(x, w, b, padding=1), [x, w, b], g)
+        assert len(calls) == expect_calls
+        for a, e in zip(got, exp):
+            torch.testing.assert_close(a / e.abs().max(), e / e.abs().max(), rtol=0, atol=5e-5)
+
+
 def test_bf16_mode_runs_and_stays_close() -> None:
     torch.manual_seed(0)
     fp32 = RomniStereo(base_channel=4, num_invdepth=16, iters=2).eval()

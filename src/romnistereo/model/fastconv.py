@@ -12,12 +12,15 @@ float32, no autocast to a lower precision, at least :data:`MIN_PIXELS` output pi
 (``ROMNI_FAST_CONV=0`` or :func:`set_fast_conv`); Winograd also needs a 3x3 kernel, at least
 :data:`MIN_OUT_CHANNELS` outputs and NNPACK (present and initialised). Anything else, or an NNPACK error (then it
 is switched off for the process with a warning), is ``F.conv2d``. Gradients: the input gradient is again a
-Winograd conv (of the output gradient with the flipped, transposed kernel); weight and bias gradients come from
-PyTorch's ``convolution_backward``.
+Winograd conv (of the output gradient with the flipped, transposed kernel); the weight gradient of a conv with
+at least :data:`WINOGRAD_WGRAD_MIN_CHANNELS` inputs and outputs is a Winograd F(3x3, 6x6) product
+(:func:`winograd_weight_grad`, 1.4-1.9x faster than oneDNN's there), other weight gradients and the bias gradient
+come from PyTorch's ``convolution_backward``.
 """
 
 from __future__ import annotations
 
+import functools
 import os
 import threading
 import warnings
@@ -71,6 +74,68 @@ MIN_PIXELS = 2048
 MIN_OUT_CHANNELS = 24
 
 
+#: Weight gradients of convs with at least this many input and output channels are Winograd products (measured at
+#: 80x320: 128 -> 127 84 vs 140 ms, 64 -> 64 26 vs 36 ms, 224 -> 128 125 vs 243 ms; but 8 -> 128 20 vs 10 ms and
+#: 140 -> 24 33 vs 31 ms, where the transforms of the wide side outweigh the small product).
+WINOGRAD_WGRAD_MIN_CHANNELS = 48
+
+
+@functools.lru_cache(maxsize=8)
+def _winograd_transforms(dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+    """The F(6x6, 3x3) transforms (interpolation points 0, +-1, +-2, +-1/2, infinity) as 2-D products:
+    (A (x) A [64, 36] for a 6x6 output-gradient tile, B^T (x) B^T [64, 64] for an 8x8 input tile,
+    G^T (x) G^T [9, 64] back to the 3x3 kernel)."""
+    bt = torch.tensor([
+        [1, 0, -21 / 4, 0, 21 / 4, 0, -1, 0],
+        [0, 1, 1, -17 / 4, -17 / 4, 1, 1, 0],
+        [0, -1, 1, 17 / 4, -17 / 4, -1, 1, 0],
+        [0, 1 / 2, 1 / 4, -5 / 2, -5 / 4, 2, 1, 0],
+        [0, -1 / 2, 1 / 4, 5 / 2, -5 / 4, -2, 1, 0],
+        [0, 2, 4, -5 / 2, -5, 1 / 2, 1, 0],
+        [0, -2, 4, 5 / 2, -5, -1 / 2, 1, 0],
+        [0, -1, 0, 21 / 4, 0, -21 / 4, 0, 1],
+    ], dtype=torch.float64)
+    g = torch.tensor([
+        [1, 0, 0], [-2 / 9, -2 / 9, -2 / 9], [-2 / 9, 2 / 9, -2 / 9], [1 / 90, 1 / 45, 2 / 45],
+        [1 / 90, -1 / 45, 2 / 45], [32 / 45, 16 / 45, 8 / 45], [32 / 45, -16 / 45, 8 / 45], [0, 0, 1],
+    ], dtype=torch.float64)
+    a = torch.tensor([
+        [1, 1, 1, 1, 1, 1, 1, 0], [0, 1, -1, 2, -2, 1 / 2, -1 / 2, 0], [0, 1, 1, 4, 4, 1 / 4, 1 / 4, 0],
+        [0, 1, -1, 8, -8, 1 / 8, -1 / 8, 0], [0, 1, 1, 16, 16, 1 / 16, 1 / 16, 0],
+        [0, 1, -1, 32, -32, 1 / 32, -1 / 32, 1],
+    ], dtype=torch.float64).t()
+    ka = torch.einsum("ka,lb->klab", a, a).reshape(64, 36)
+    kb = torch.einsum("ka,lb->klab", bt, bt).reshape(64, 64)
+    kg = torch.einsum("ku,lv->uvkl", g, g).reshape(9, 64)
+    return tuple(t.to(dtype=dtype, device=device).contiguous() for t in (ka, kb, kg))  # type: ignore[return-value]
+
+
+def winograd_weight_grad(x: Tensor, grad: Tensor, padding: tuple[int, int]) -> Tensor:
+    """The weight gradient of a 3x3, stride-1 conv: x [B, I, H, W] (its input), grad [B, O, Ho, Wo] (the gradient of
+    its output, padding (ph, pw)) -> [O, I, 3, 3].
+
+    Differentiating the F(6x6, 3x3) Winograd conv gives dW = G^T [sum over 6x6 tiles of (A dY A^T) * (B^T X B)] G
+    (X: the 8x8 input tile under a 6x6 output tile): both tile transforms are one matrix product each, the sum over
+    tiles is a batched product per transform point (64 GEMMs [O, tiles] x [tiles, I]): ~5x fewer multiplications
+    than the direct sum. Rounding: relative error ~1e-5 of the gradient's scale (fp32)."""
+    b, i, h, w = x.shape
+    o, ho, wo = grad.shape[1:]
+    ph, pw = padding
+    ty, tx = -(-ho // 6), -(-wo // 6)
+    tiles = b * ty * tx
+    ka, kb, kg = _winograd_transforms(x.dtype, x.device)
+    # Output-gradient tiles [O, 36, tiles] (zero rows and columns past the edge add nothing) -> [O, 64, tiles].
+    g = F.pad(grad, (0, 6 * tx - wo, 0, 6 * ty - ho)).view(b, o, ty, 6, tx, 6)
+    u = torch.matmul(ka, g.permute(1, 3, 5, 0, 2, 4).reshape(o, 36, tiles))
+    # Overlapping 8x8 input tiles at stride 6 [I, 64, tiles] -> [I, 64, tiles].
+    xp = F.pad(x, (pw, 6 * tx + 2 - w - pw, ph, 6 * ty + 2 - h - ph))
+    st = xp.stride()
+    cols = xp.as_strided((i, 8, 8, b, ty, tx), (st[1], st[2], st[3], st[0], 6 * st[2], 6 * st[3]))
+    v = torch.matmul(kb, cols.reshape(i, 64, tiles))
+    m = torch.bmm(u.permute(1, 0, 2), v.permute(1, 2, 0))  # [64, O, I]
+    return torch.mm(kg, m.view(64, o * i)).view(3, 3, o, i).permute(2, 3, 0, 1).contiguous()
+
+
 def _fast_allowed(x: Tensor, weight: Tensor) -> bool:
     return (
         x.device.type == "cpu"
@@ -111,14 +176,25 @@ class _WinogradConv(torch.autograd.Function):
                 want_x = False
             except RuntimeError as err:
                 _disable(err)
-        mask = [want_x, bool(ctx.needs_input_grad[1]), ctx.has_bias and bool(ctx.needs_input_grad[2])]
+        want_w = bool(ctx.needs_input_grad[1])
+        if want_w and min(weight.shape[:2]) >= WINOGRAD_WGRAD_MIN_CHANNELS and (kh, kw) == (3, 3):
+            grad_w = winograd_weight_grad(x, grad, (ph, pw))
+            want_w = False
+        want_b = ctx.has_bias and bool(ctx.needs_input_grad[2])
+        if want_b and not (want_x or want_w):
+            # Alone, the bias gradient is a sum (oneDNN's backward would compute the weight gradient for it too).
+            grad_b = grad.sum((0, 2, 3))
+            want_b = False
+        mask = [want_x, want_w, want_b]
         if any(mask):
-            gx, grad_w, grad_b = torch.ops.aten.convolution_backward(
+            gx, gw, grad_b = torch.ops.aten.convolution_backward(
                 grad, x, weight, [weight.shape[0]] if ctx.has_bias else None, [1, 1], [ph, pw], [1, 1], False,
                 [0, 0], 1, mask,
             )
             if want_x:
                 grad_x = gx
+            if want_w:
+                grad_w = gw
         return grad_x, grad_w, grad_b, None
 
 
