@@ -169,6 +169,30 @@ def test_fast_convs_match_torch() -> None:
         fastconv.set_fast_conv(True)
 
 
+@pytest.mark.parametrize("batch", [1, 2])
+@pytest.mark.parametrize(("cin", "cout", "k", "bias"), [(36, 64, 1, True), (128, 9, 1, False), (1, 64, 7, True)])
+def test_1x1_and_single_input_convs_match_torch(batch: int, cin: int, cout: int, k: int,
+                                                           bias: bool) -> None:
+    """fastconv.conv2d's 1x1 convs and its one-input-channel conv with the im2col weight gradient: values and
+    all gradients equal F.conv2d's."""
+    torch.manual_seed(0)
+    x = torch.randn(batch, cin, 40, 64, requires_grad=True)  # 2560 px >= MIN_PIXELS
+    w = torch.randn(cout, cin, k, k, requires_grad=True)
+    b = torch.randn(cout, requires_grad=True) if bias else None
+    inputs = [x, w] + ([b] if bias else [])
+    y = fastconv.conv2d(x, w, b, k // 2)
+    ref = F.conv2d(x, w, b, padding=k // 2)
+    torch.testing.assert_close(y, ref, rtol=1e-5, atol=1e-4)
+    g = torch.randn_like(ref)
+    for a, e in zip(torch.autograd.grad(y, inputs, g), torch.autograd.grad(ref, inputs, g)):
+        torch.testing.assert_close(a, e, rtol=1e-4, atol=1e-3)
+    # The weight gradient alone (the motion encoder's estimate input needs none).
+    xd = x.detach()
+    got = torch.autograd.grad(fastconv.conv2d(xd, w, b, k // 2), [w], g)[0]
+    torch.testing.assert_close(got, torch.autograd.grad(F.conv2d(xd, w, b, padding=k // 2), [w], g)[0],
+                               rtol=1e-4, atol=1e-3)
+
+
 @pytest.mark.parametrize("pad", [(1, 1), (1, 0), (0, 2)])
 def test_winograd_weight_gradient_matches_the_direct_one(pad: tuple[int, int]) -> None:
     """Batch 2, sizes that are no multiple of the 6x6 tiles, asymmetric padding: against a float64 reference."""

@@ -7,7 +7,9 @@ residual head's single-output 3x3 conv, which oneDNN runs ~5x below its normal r
 to its 9 taps plus a shifted sum (BENCHMARKS.md). Both change the rounding only (Winograd: relative error ~1e-5 of
 the output's scale); test-mode predictions stay within the model's tolerance against the official code.
 
-What. :func:`conv2d` is ``F.conv2d`` (stride 1, no dilation, one group) taking those paths where it can: CPU,
+What. :func:`conv2d` is ``F.conv2d`` (stride 1, no dilation, one group) taking those paths, and one more for the
+backward pass (convs of one input channel get an im2col weight gradient, :class:`_SingleInputConv`), where it
+can: CPU,
 float32, no autocast to a lower precision, at least :data:`MIN_PIXELS` output pixels, not switched off
 (``ROMNI_FAST_CONV=0`` or :func:`set_fast_conv`); Winograd also needs a 3x3 kernel, at least
 :data:`MIN_OUT_CHANNELS` outputs and NNPACK (present and initialised). Anything else, or an NNPACK error (then it
@@ -198,6 +200,36 @@ class _WinogradConv(torch.autograd.Function):
         return grad_x, grad_w, grad_b, None
 
 
+class _SingleInputConv(torch.autograd.Function):
+    """A stride-1 conv with ONE input channel (the motion encoder's 7x7 1 -> 64): oneDNN's forward, but the weight
+    gradient as the product of the output gradient with the input's im2col ([k*k, pixels], small for one channel):
+    24 -> 8 ms at 80x320."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, int]) -> Tensor:  # noqa: ANN001
+        ctx.save_for_backward(x, weight)
+        ctx.padding = padding
+        ctx.has_bias = bias is not None
+        return F.conv2d(x, weight, bias, 1, padding)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):  # noqa: ANN001, ANN205
+        x, weight = ctx.saved_tensors
+        o, _, kh, kw = weight.shape
+        grad = grad.contiguous()
+        grad_x = grad_w = grad_b = None
+        if ctx.needs_input_grad[0]:
+            grad_x = torch.ops.aten.convolution_backward(
+                grad, x, weight, None, [1, 1], list(ctx.padding), [1, 1], False, [0, 0], 1, [True, False, False])[0]
+        if ctx.needs_input_grad[1]:
+            cols = F.unfold(x, (kh, kw), padding=ctx.padding)  # [B, kh*kw, pixels]
+            g = grad.view(grad.shape[0], o, -1)
+            grad_w = torch.matmul(g, cols.transpose(1, 2)).sum(0).view_as(weight)
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            grad_b = grad.sum((0, 2, 3))
+        return grad_x, grad_w, grad_b, None
+
+
 def single_output_conv2d(x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, int]) -> Tensor:
     """A conv with ONE output channel (the residual depth head, 128 -> 1, 3x3) as a 1x1 conv to kh*kw maps and
     their shifted sum (4x faster than oneDNN's direct kernel for it, see BENCHMARKS.md). Differentiable."""
@@ -231,6 +263,8 @@ def conv2d(x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, i
         kh, kw = weight.shape[-2:]
         if weight.shape[0] == 1 and kh * kw > 1:
             return single_output_conv2d(x, weight, bias, pad)
+        if weight.shape[1] == 1 and kh * kw > 1 and torch.is_grad_enabled() and weight.requires_grad:
+            return _SingleInputConv.apply(x, weight, bias, pad)
         if pad[0] <= 2 and pad[1] <= 2 and would_use_winograd(x, weight):
             try:
                 if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad

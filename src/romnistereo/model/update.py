@@ -40,13 +40,12 @@ class PanoConv2d(nn.Conv2d):
 
     def conv_with(self, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
         """This conv's padding and seam with another weight/bias (e.g. several convs' weights stacked so that
-        convs sharing an input run as one). 3x3 kernels take the Winograd path of :mod:`fastconv` on CPU."""
+        convs sharing an input run as one), through :func:`fastconv.conv2d` (Winograd 3x3 and other fast paths on
+        CPU)."""
         ph, pw = self.padding
         if self.seam_padding == "circular" and pw > 0:
             x = F.pad(x, (pw, pw, 0, 0), mode="circular")
             pw = 0
-        if self.kernel_size[0] == 1 and self.kernel_size[1] == 1:
-            return F.conv2d(x, weight, bias, 1, (ph, pw))
         return fastconv.conv2d(x, weight, bias, (ph, pw))
 
 
