@@ -130,6 +130,26 @@ def _store(out: Tensor | None, op: Callable[..., Tensor], *args: Tensor) -> Tens
     return out.copy_(op(*args))
 
 
+class _LerpKeepingDifference(torch.autograd.Function):
+    """``torch.lerp(start, end, weight)`` that keeps ``end - start`` for its backward instead of both inputs. In
+    the fused training path the inputs are column groups of the gathered tables, which torch's lerp would keep
+    alive whole (paper size, C = 4: 300 MB of the ~2 GB a training step keeps for its backward)."""
+
+    @staticmethod
+    def forward(ctx, start: Tensor, end: Tensor, weight: Tensor) -> Tensor:  # noqa: ANN001
+        diff = end - start
+        ctx.save_for_backward(diff, weight)
+        return torch.addcmul(start, diff, weight)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):  # noqa: ANN001, ANN205
+        diff, weight = ctx.saved_tensors
+        grad_end = grad * weight
+        grad_start = grad - grad_end if ctx.needs_input_grad[0] else None
+        grad_weight = (grad * diff).sum_to_size(weight.shape) if ctx.needs_input_grad[2] else None
+        return grad_start, grad_end if ctx.needs_input_grad[1] else None, grad_weight
+
+
 def _check_volumes(volumes: list[Tensor]) -> None:
     if len(volumes) != NUM_CAMERAS:
         raise ValueError(f"expected {NUM_CAMERAS} spherical volumes, got {len(volumes)}")
@@ -265,7 +285,11 @@ class OppositeAdaptive(VolumeGenerator):
         logits = torch.matmul(hidden, mlp.linear2.weight.flatten(1)[0].to(hidden.dtype)).add_(mlp.linear2.bias)
         # The blending weights are float32 whatever precision the tables are in.
         weight = torch.sigmoid(logits.float())[..., None]
-        return _store(out, torch.lerp, second_vol, first_vol, weight.to(first_vol.dtype))
+        weight = weight.to(first_vol.dtype)
+        if torch.is_grad_enabled() and (first_vol.requires_grad or second_vol.requires_grad or weight.requires_grad):
+            blended = _LerpKeepingDifference.apply(second_vol, first_vol, weight)
+            return blended if out is None else out.copy_(blended)
+        return _store(out, torch.lerp, second_vol, first_vol, weight)
 
     def combine(self, gathered: list[list[Tensor]], columns: Tensor, width: int,
                 reference_out: Tensor | None = None) -> tuple[Tensor, Tensor]:

@@ -121,10 +121,11 @@ class MotionEncoder(nn.Module):
 
     def features(self, corr: Tensor, index: Tensor) -> list[Tensor]:
         """The output as its two parts [127 features, index] (concatenated by :meth:`forward`)."""
-        # In-place ReLUs on fresh conv outputs: conv backward does not need its output, ReLU's uses its own.
-        cor = F.relu(self.convc2(F.relu(self.convc1(corr), inplace=True)), inplace=True)
-        dep = F.relu(self.convd2(F.relu(self.convd1(index), inplace=True)), inplace=True)
-        out = F.relu(self.conv(torch.cat([cor, dep], dim=1)), inplace=True)
+        # In-place ReLUs on fresh conv outputs: conv backward does not need its output, ReLU's uses its own. The
+        # two branches' last ReLU runs on their concatenation, so that training keeps one copy of it, not two.
+        cor = self.convc2(F.relu(self.convc1(corr), inplace=True))
+        dep = self.convd2(F.relu(self.convd1(index), inplace=True))
+        out = F.relu(self.conv(F.relu(torch.cat([cor, dep], dim=1), inplace=True)), inplace=True)
         return [out, index]
 
 
