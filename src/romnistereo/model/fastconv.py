@@ -170,7 +170,9 @@ class _WinogradConv(torch.autograd.Function):
         grad = grad.contiguous()
         grad_x = grad_w = grad_b = None
         want_x = bool(ctx.needs_input_grad[0])
-        if want_x:
+        # The input gradient is a conv with Cin outputs: Winograd only where it has enough of them (8 -> 128:
+        # NNPACK's 128 -> 8 takes 12 ms, oneDNN's input and weight gradients together 21 instead of 12 + 12).
+        if want_x and weight.shape[1] >= MIN_OUT_CHANNELS:
             try:
                 # d(conv)/dx: a full correlation with the flipped kernel, channels swapped.
                 flipped = weight.flip(2, 3).transpose(0, 1)
