@@ -130,24 +130,44 @@ def _store(out: Tensor | None, op: Callable[..., Tensor], *args: Tensor) -> Tens
     return out.copy_(op(*args))
 
 
-class _LerpKeepingDifference(torch.autograd.Function):
-    """``torch.lerp(start, end, weight)`` that keeps ``end - start`` for its backward instead of both inputs. In
-    the fused training path the inputs are column groups of the gathered tables, which torch's lerp would keep
-    alive whole (paper size, C = 4: 300 MB of the ~2 GB a training step keeps for its backward)."""
+class _OppositeBlend(torch.autograd.Function):
+    """The fused opposite-adaptive blend for training (float32): gathered tables first, second [q, n, K] holding
+    [S | P | ...] (C columns each) -> sigmoid(w2 . relu(P_1 + P_2 + b1) + b2) * (S_1 - S_2) + S_2, [q, n, C].
+
+    Why not autograd of the plain ops: their backward would keep both whole tables (lerp keeps its inputs, which
+    are column groups of them: 300 MB at paper size, C = 4) and assemble each table's gradient from its column
+    groups' gradients with a concatenation (~70 ms a table). This keeps S_1 - S_2, the ReLU output and the
+    weight, and writes each table's gradient in place."""
 
     @staticmethod
-    def forward(ctx, start: Tensor, end: Tensor, weight: Tensor) -> Tensor:  # noqa: ANN001
-        diff = end - start
-        ctx.save_for_backward(diff, weight)
-        return torch.addcmul(start, diff, weight)
+    def forward(ctx, first: Tensor, second: Tensor, b1: Tensor, w2: Tensor, b2: Tensor, c: int) -> Tensor:  # noqa: ANN001
+        s1, p1 = first[..., :c], first[..., c : 2 * c]
+        s2, p2 = second[..., :c], second[..., c : 2 * c]
+        hidden = torch.add(p1, p2).add_(b1).relu_()
+        weight = torch.sigmoid(torch.matmul(hidden, w2).add_(b2))[..., None]
+        diff = s1 - s2
+        ctx.save_for_backward(diff, hidden, weight, w2)
+        ctx.c, ctx.widths = c, (first.shape[-1], second.shape[-1])
+        return torch.addcmul(s2, diff, weight)
 
     @staticmethod
     def backward(ctx, grad: Tensor):  # noqa: ANN001, ANN205
-        diff, weight = ctx.saved_tensors
-        grad_end = grad * weight
-        grad_start = grad - grad_end if ctx.needs_input_grad[0] else None
-        grad_weight = (grad * diff).sum_to_size(weight.shape) if ctx.needs_input_grad[2] else None
-        return grad_start, grad_end if ctx.needs_input_grad[1] else None, grad_weight
+        diff, hidden, weight, w2 = ctx.saved_tensors
+        c = ctx.c
+        # d out / d weight = diff; d weight / d logit = w (1 - w); ReLU passes where hidden > 0.
+        g_logit = (grad * diff).sum(-1, keepdim=True).mul_(weight * (1 - weight))  # [q, n, 1]
+        g_hidden = (g_logit * w2).mul_(hidden > 0)  # [q, n, C]
+        lead = grad.shape[:-1]
+        g_first = grad.new_zeros(*lead, ctx.widths[0]) if ctx.widths[0] > 2 * c else grad.new_empty(*lead, 2 * c)
+        g_second = grad.new_zeros(*lead, ctx.widths[1]) if ctx.widths[1] > 2 * c else grad.new_empty(*lead, 2 * c)
+        torch.mul(grad, weight, out=g_first[..., :c])
+        torch.sub(grad, g_first[..., :c], out=g_second[..., :c])
+        g_first[..., c : 2 * c] = g_hidden
+        g_second[..., c : 2 * c] = g_hidden
+        g_b1 = g_hidden.reshape(-1, c).sum(0) if ctx.needs_input_grad[2] else None
+        g_w2 = (g_logit * hidden).reshape(-1, c).sum(0) if ctx.needs_input_grad[3] else None
+        g_b2 = g_logit.sum().reshape(1) if ctx.needs_input_grad[4] else None
+        return g_first, g_second, g_b1, g_w2, g_b2, None
 
 
 def _check_volumes(volumes: list[Tensor]) -> None:
@@ -279,17 +299,20 @@ class OppositeAdaptive(VolumeGenerator):
 
     def _blend(self, mlp: PointwiseMLP, first: list[Tensor], second: list[Tensor], out: Tensor | None = None) -> Tensor:
         c = self.channels
-        (first_vol, first_proj), (second_vol, second_proj) = (split_columns(t[0], [c, c]) for t in (first, second))
+        w2 = mlp.linear2.weight.flatten(1)[0]
+        first_table, second_table = first[0], second[0]
+        if torch.is_grad_enabled() and first_table.dtype == torch.float32 and not torch.is_autocast_enabled(
+                first_table.device.type):
+            blended = _OppositeBlend.apply(first_table, second_table, self._fused_bias(mlp), w2, mlp.linear2.bias, c)
+            return blended if out is None else out.copy_(blended)
+        (first_vol, first_proj), (second_vol, second_proj) = (split_columns(t, [c, c]) for t in (first_table,
+                                                                                                 second_table))
         hidden = torch.add(first_proj, second_proj)
         hidden = hidden.add_(self._fused_bias(mlp).to(hidden.dtype)).relu_()
-        logits = torch.matmul(hidden, mlp.linear2.weight.flatten(1)[0].to(hidden.dtype)).add_(mlp.linear2.bias)
+        logits = torch.matmul(hidden, w2.to(hidden.dtype)).add_(mlp.linear2.bias)
         # The blending weights are float32 whatever precision the tables are in.
         weight = torch.sigmoid(logits.float())[..., None]
-        weight = weight.to(first_vol.dtype)
-        if torch.is_grad_enabled() and (first_vol.requires_grad or second_vol.requires_grad or weight.requires_grad):
-            blended = _LerpKeepingDifference.apply(second_vol, first_vol, weight)
-            return blended if out is None else out.copy_(blended)
-        return _store(out, torch.lerp, second_vol, first_vol, weight)
+        return _store(out, torch.lerp, second_vol, first_vol, weight.to(first_vol.dtype))
 
     def combine(self, gathered: list[list[Tensor]], columns: Tensor, width: int,
                 reference_out: Tensor | None = None) -> tuple[Tensor, Tensor]:
