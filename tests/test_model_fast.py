@@ -324,3 +324,19 @@ def test_bench_json_layout(tmp_path: Path) -> None:
     assert list(data) == ["sweep_grid"]
     entry = data["sweep_grid"]
     assert entry["case"] == "sweep_grid" and entry["ours_s"] > 0 and "machine" in entry
+
+
+def test_bench_compares_with_the_reference_without_warm_up(tmp_path: Path) -> None:
+    """With --warmup 0 the first timed runs' outputs are compared (this raised a KeyError before)."""
+    repo = os.environ.get("ROMNI_REFERENCE_REPO")
+    if not repo or not (Path(repo) / "module" / "network.py").is_file():
+        pytest.skip("set ROMNI_REFERENCE_REPO to a checkout of HalleyJiang/RomniStereo to compare with it")
+    out = tmp_path / "bench.json"
+    env = dict(os.environ, ROMNI_CACHE_DIR=str(tmp_path / "cache"))
+    proc = subprocess.run([sys.executable, "-m", "romnistereo.apps.bench", "--size", "synthetic", "--cases",
+                           "infer_C4", "--reference-repo", repo, "--repeats", "1", "--warmup", "0", "--no-memory",
+                           "--json", str(out)], capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    entry = json.loads(out.read_text())["infer_C4"]
+    assert "error" not in entry, entry.get("error")
+    assert entry["ratio"] > 0 and 0 <= entry["max_abs_diff"] < 1e-2

@@ -486,9 +486,10 @@ def worker_timing(spec: dict[str, Any]) -> dict[str, Any]:
     for _ in range(int(spec.get("repeats", 3))):
         for k, fn in fns.items():
             start = time.perf_counter()
-            fn()
+            result = fn()
             r.sync()
             times[k].append(time.perf_counter() - start)
+            first.setdefault(k, result)  # with --warmup 0 the first timed run's output is compared
     for k in fns:
         out[f"{k}_times"] = times[k]
         out[f"{k}_s"] = statistics.median(times[k])
