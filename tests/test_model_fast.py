@@ -248,7 +248,7 @@ def test_bf16_mode_runs_and_stays_close() -> None:
         RomniStereo(base_channel=4, precision="fp16")  # type: ignore[arg-type]
 
 
-def test_checkpointed_updates_give_the_same_gradients() -> None:
+def test_checkpointed_updates_give_the_same_gradients_and_statistics() -> None:
     torch.manual_seed(0)
     a = RomniStereo(base_channel=4, num_invdepth=16, iters=2)
     b = RomniStereo(base_channel=4, num_invdepth=16, iters=2, checkpoint_updates=True)
@@ -261,6 +261,9 @@ def test_checkpointed_updates_give_the_same_gradients() -> None:
     lb.backward()
     for (name, pa), pb in zip(a.named_parameters(), b.parameters()):
         torch.testing.assert_close(pa.grad, pb.grad, rtol=1e-4, atol=1e-5, msg=name)
+    # The recomputed extractor does not update the BatchNorm statistics a second time.
+    for (name, ba), bb in zip(a.named_buffers(), b.buffers()):
+        torch.testing.assert_close(ba, bb, msg=name)
 
 
 @pytest.fixture

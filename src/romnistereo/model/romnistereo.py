@@ -86,9 +86,10 @@ class RomniStereo(nn.Module):
             depth accumulator) and the upsampling stay float32. Fast only where the hardware has bf16 units
             (CUDA, or a CPU with AVX512-BF16/AMX); elsewhere oneDNN emulates it slowly and a warning says so.
             Takes precedence over ``mixed_precision``.
-        checkpoint_updates: in training, recompute each recurrent iteration's update block and the volume stage
-            during the backward pass instead of keeping their activations (``torch.utils.checkpoint``): they are
-            most of the training memory (~2.3 GB of 4.2 GB at paper size, C = 4), for ~20 % more time per step.
+        checkpoint_updates: in training, recompute each recurrent iteration's update block, the volume stage and
+            the extractor during the backward pass instead of keeping their activations
+            (``torch.utils.checkpoint``; the BatchNorm statistics are still updated once a step): at paper size,
+            C = 4, peak memory 3.3 -> 2.0 GB (official: 3.7) for ~30 % more time per step (BENCHMARKS.md).
 
     Implementation notes (see BENCHMARKS.md for the measurements): for volume generators with a channels-last
     form (all three built-in ones) the sweep is a precomputed bilinear gather (:class:`SweepTable`, cached per
@@ -201,8 +202,12 @@ class RomniStereo(nn.Module):
         factor = 2**self.num_downsample
         amp = self._autocast_factory(device)
 
-        with amp():
-            feats = self.encoder(imgs.flatten(0, 1))
+        if self.checkpoint_updates and torch.is_grad_enabled() and self.training:
+            feats = torch.utils.checkpoint.checkpoint(self._encode_recomputable(amp), imgs.flatten(0, 1),
+                                                      use_reentrant=False)
+        else:
+            with amp():
+                feats = self.encoder(imgs.flatten(0, 1))
         feats = feats.float()
         fused = self.volume_gen.supports_fused and min(feats.shape[-2:]) >= 2
         if fused:
@@ -303,6 +308,27 @@ class RomniStereo(nn.Module):
         while len(self._sweep_tables) > MAX_SWEEP_TABLES:
             self._sweep_tables.popitem(last=False)
         return table
+
+    def _encode_recomputable(self, amp: Callable[[], contextlib.AbstractContextManager]) -> Callable[[Tensor], Tensor]:
+        """The extractor as a function for ``checkpoint``: its recomputation in the backward pass restores the
+        BatchNorm running statistics afterwards, so that a step updates them once, as without checkpointing."""
+        calls = [0]
+
+        def encode(images: Tensor) -> Tensor:
+            calls[0] += 1
+            norms = [m for m in self.encoder.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+            saved = [(m, [t.clone() for t in (m.running_mean, m.running_var, m.num_batches_tracked)
+                          if t is not None]) for m in norms] if calls[0] > 1 else []
+            try:
+                with amp():
+                    return self.encoder(images)
+            finally:
+                for m, tensors in saved:
+                    live = [t for t in (m.running_mean, m.running_var, m.num_batches_tracked) if t is not None]
+                    for t, old in zip(live, tensors):
+                        t.copy_(old)
+
+        return encode
 
     def _volumes_fast(
         self, feats: Tensor, grids: Tensor, amp: Callable[[], contextlib.AbstractContextManager]
