@@ -170,17 +170,17 @@ def test_fast_convs_match_torch() -> None:
 
 
 @pytest.mark.parametrize("batch", [1, 2])
-@pytest.mark.parametrize(("cin", "cout", "k", "bias"), [(36, 64, 1, True), (128, 9, 1, False), (1, 64, 7, True)])
-def test_1x1_and_single_input_convs_match_torch(batch: int, cin: int, cout: int, k: int,
-                                                           bias: bool) -> None:
-    """fastconv.conv2d's 1x1 convs and its one-input-channel conv with the im2col weight gradient: values and
-    all gradients equal F.conv2d's."""
+@pytest.mark.parametrize(("cin", "cout", "k", "bias"), [(1, 64, 7, True), (1, 32, 3, False), (1, 8, 5, True)])
+def test_single_input_convs_match_torch(batch: int, cin: int, cout: int, k: int, bias: bool) -> None:
+    """fastconv.conv2d's one-input-channel convs (im2col weight gradient): values and all gradients equal
+    F.conv2d's, whatever the kernel size and with or without a bias (the 3x3 one would otherwise be Winograd)."""
     torch.manual_seed(0)
     x = torch.randn(batch, cin, 40, 64, requires_grad=True)  # 2560 px >= MIN_PIXELS
     w = torch.randn(cout, cin, k, k, requires_grad=True)
     b = torch.randn(cout, requires_grad=True) if bias else None
     inputs = [x, w] + ([b] if bias else [])
     y = fastconv.conv2d(x, w, b, k // 2)
+    assert type(y.grad_fn).__name__ == "_SingleInputConvBackward"  # the path under test, not F.conv2d itself
     ref = F.conv2d(x, w, b, padding=k // 2)
     torch.testing.assert_close(y, ref, rtol=1e-5, atol=1e-4)
     g = torch.randn_like(ref)

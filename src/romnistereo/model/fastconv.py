@@ -9,8 +9,7 @@ the output's scale); test-mode predictions stay within the model's tolerance aga
 
 What. :func:`conv2d` is ``F.conv2d`` (stride 1, no dilation, one group) taking those paths, and one more for the
 backward pass (convs of one input channel get an im2col weight gradient, :class:`_SingleInputConv`), where it
-can: CPU,
-float32, no autocast to a lower precision, at least :data:`MIN_PIXELS` output pixels, not switched off
+can: CPU, float32, no autocast to a lower precision, at least :data:`MIN_PIXELS` output pixels, not switched off
 (``ROMNI_FAST_CONV=0`` or :func:`set_fast_conv`); Winograd also needs a 3x3 kernel, at least
 :data:`MIN_OUT_CHANNELS` outputs and NNPACK (present and initialised). Anything else, or an NNPACK error (then it
 is switched off for the process with a warning), is ``F.conv2d``. Gradients: the input gradient is again a

@@ -316,17 +316,16 @@ class RomniStereo(nn.Module):
 
         def encode(images: Tensor) -> Tensor:
             calls[0] += 1
-            norms = [m for m in self.encoder.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-            saved = [(m, [t.clone() for t in (m.running_mean, m.running_var, m.num_batches_tracked)
-                          if t is not None]) for m in norms] if calls[0] > 1 else []
+            # (statistic, its value before the recomputation) for every BatchNorm buffer; none on the first call.
+            saved = [(t, t.clone()) for m in self.encoder.modules() if calls[0] > 1
+                     and isinstance(m, torch.nn.modules.batchnorm._BatchNorm)
+                     for t in (m.running_mean, m.running_var, m.num_batches_tracked) if t is not None]
             try:
                 with amp():
                     return self.encoder(images)
             finally:
-                for m, tensors in saved:
-                    live = [t for t in (m.running_mean, m.running_var, m.num_batches_tracked) if t is not None]
-                    for t, old in zip(live, tensors):
-                        t.copy_(old)
+                for t, before in saved:
+                    t.copy_(before)
 
         return encode
 
