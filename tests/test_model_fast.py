@@ -10,6 +10,7 @@ import math
 import os
 import subprocess
 import sys
+from functools import partial
 from pathlib import Path
 
 import pytest
@@ -19,6 +20,7 @@ from conftest import GENERATORS
 
 from romnistereo.model import CorrPyramid, RomniStereo, fastconv
 from romnistereo.model.context import sample_depth_linear
+from romnistereo.model.generators import OppositeAdaptive
 from romnistereo.model.gradbank import GradientBank
 from romnistereo.model.sweep import SweepTable, spherical_sweep
 
@@ -83,6 +85,56 @@ def test_fused_volumes_in_many_chunks(generator: str, monkeypatch: pytest.Monkey
         ref_f, corr_f = model._volumes_fast(feats, grids, amp)
     torch.testing.assert_close(ref_f, ref_c, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(corr_f, corr_c, rtol=1e-5, atol=1e-5)
+
+
+def _graph_has(t: torch.Tensor, node: str) -> bool:
+    """Whether a node named ``node`` is in ``t``'s autograd graph."""
+    todo, seen = [t.grad_fn], set()
+    while todo:
+        fn = todo.pop()
+        if fn is None or fn in seen:
+            continue
+        if type(fn).__name__ == node:
+            return True
+        seen.add(fn)
+        todo += [f for f, _ in fn.next_functions]
+    return False
+
+
+@pytest.mark.parametrize("grid_embedding", [True, False])
+@pytest.mark.parametrize("outputs", ["both", "reference", "correlation"])
+def test_fused_training_volumes_in_ragged_chunks(grid_embedding: bool, outputs: str,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """The opposite-adaptive training pass (one autograd function, chunks of 100 of the 512 points, the last one
+    ragged) gives the classic path's values and gradients, also when only one of its outputs is used."""
+    import romnistereo.model.generators as generators_module
+
+    monkeypatch.setattr(generators_module, "TRAIN_CHUNK_POINTS", 100)
+    torch.manual_seed(0)
+    model = RomniStereo(base_channel=3, num_invdepth=16,
+                        volume_generator=partial(OppositeAdaptive, grid_embedding=grid_embedding))
+    feats = torch.randn(1, 4, 3, 9, 11, requires_grad=True)
+    grids = grids_with_edge_cases()
+    amp = model._autocast_factory(feats.device)
+    params = list(model.volume_gen.parameters())
+    results = []
+    for fused in (False, True):
+        ref, corr = model._volumes_fast(feats, grids, amp) if fused else classic_volumes(model, feats, grids)
+        if fused:
+            assert _graph_has(ref, "_OppositeVolumesBackward")  # the path under test
+        g = torch.Generator().manual_seed(1)
+        loss = 0
+        if outputs in ("both", "reference"):
+            loss = loss + (ref * torch.randn(ref.shape, generator=g)).sum()
+        if outputs in ("both", "correlation"):
+            loss = loss + (corr * torch.randn(corr.shape, generator=g)).sum()
+        grads = torch.autograd.grad(loss, [feats, *params], allow_unused=True, materialize_grads=True)
+        results.append((ref.detach(), corr.detach(), grads))
+    (ref_c, corr_c, grads_c), (ref_f, corr_f, grads_f) = results
+    torch.testing.assert_close(ref_f, ref_c, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(corr_f, corr_c, rtol=1e-5, atol=1e-5)
+    for a, b in zip(grads_f, grads_c):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
 
 
 @pytest.mark.parametrize("generator", sorted(GENERATORS))

@@ -76,16 +76,17 @@ MIN_OUT_CHANNELS = 24
 
 
 #: Weight gradients of convs with at least this many input and output channels are Winograd products (measured at
-#: 80x320: 128 -> 127 84 vs 140 ms, 64 -> 64 26 vs 36 ms, 224 -> 128 125 vs 243 ms; but 8 -> 128 20 vs 10 ms and
-#: 140 -> 24 33 vs 31 ms, where the transforms of the wide side outweigh the small product).
-WINOGRAD_WGRAD_MIN_CHANNELS = 48
+#: 80x320 against oneDNN: 128 -> 127 58 vs 140 ms, 64 -> 64 22 vs 35 ms, 140 -> 24 28 vs 32 ms, 24 -> 140 25 vs 32 ms,
+#: 32 -> 32 even; but 8 -> 128 18 vs 10 ms and 16 -> 16 4.4 vs 2.7 ms, where the transforms of the wide side
+#: outweigh the small product).
+WINOGRAD_WGRAD_MIN_CHANNELS = 24
 
 
 @functools.lru_cache(maxsize=8)
 def _winograd_transforms(dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
-    """The F(6x6, 3x3) transforms (interpolation points 0, +-1, +-2, +-1/2, infinity) as 2-D products:
-    (A (x) A [64, 36] for a 6x6 output-gradient tile, B^T (x) B^T [64, 64] for an 8x8 input tile,
-    G^T (x) G^T [9, 64] back to the 3x3 kernel)."""
+    """The F(6x6, 3x3) transforms (interpolation points 0, +-1, +-2, +-1/2, infinity): A [8, 6] (a 6x6
+    output-gradient tile to 8x8: A dY A^T), B^T [8, 8] (an 8x8 input tile: B^T X B), and G^T (x) G^T [9, 64] (back to
+    the 3x3 kernel, as one 2-D product)."""
     bt = torch.tensor([
         [1, 0, -21 / 4, 0, 21 / 4, 0, -1, 0],
         [0, 1, 1, -17 / 4, -17 / 4, 1, 1, 0],
@@ -105,10 +106,16 @@ def _winograd_transforms(dtype: torch.dtype, device: torch.device) -> tuple[Tens
         [0, 1, -1, 8, -8, 1 / 8, -1 / 8, 0], [0, 1, 1, 16, 16, 1 / 16, 1 / 16, 0],
         [0, 1, -1, 32, -32, 1 / 32, -1 / 32, 1],
     ], dtype=torch.float64).t()
-    ka = torch.einsum("ka,lb->klab", a, a).reshape(64, 36)
-    kb = torch.einsum("ka,lb->klab", bt, bt).reshape(64, 64)
     kg = torch.einsum("ku,lv->uvkl", g, g).reshape(9, 64)
-    return tuple(t.to(dtype=dtype, device=device).contiguous() for t in (ka, kb, kg))  # type: ignore[return-value]
+    return tuple(t.to(dtype=dtype, device=device).contiguous() for t in (a, bt, kg))  # type: ignore[return-value]
+
+
+def _transform_tiles(m: Tensor, tiles: Tensor) -> Tensor:
+    """M X M^T for every tile: m [8, k], tiles [C, k, k, T] (T tiles) -> [C, 64, T] (transform point i*8 + j). As
+    two passes of 8 x k products (one per tile axis), 4x fewer multiplications than one 64 x k^2 product."""
+    c, k, _, t = tiles.shape
+    rows = torch.matmul(m, tiles.view(c, k, k * t))  # [C, 8, k*T]: the first tile axis transformed
+    return torch.matmul(m, rows.view(c * 8, k, t)).view(c, 64, t)
 
 
 def winograd_weight_grad(x: Tensor, grad: Tensor, padding: tuple[int, int]) -> Tensor:
@@ -116,7 +123,7 @@ def winograd_weight_grad(x: Tensor, grad: Tensor, padding: tuple[int, int]) -> T
     its output, padding (ph, pw)) -> [O, I, 3, 3].
 
     Differentiating the F(6x6, 3x3) Winograd conv gives dW = G^T [sum over 6x6 tiles of (A dY A^T) * (B^T X B)] G
-    (X: the 8x8 input tile under a 6x6 output tile): both tile transforms are one matrix product each, the sum over
+    (X: the 8x8 input tile under a 6x6 output tile): the tile transforms are separable products, the sum over
     tiles is a batched product per transform point (64 GEMMs [O, tiles] x [tiles, I]): ~5x fewer multiplications
     than the direct sum. Rounding: relative error ~1e-5 of the gradient's scale (fp32)."""
     b, i, h, w = x.shape
@@ -124,15 +131,15 @@ def winograd_weight_grad(x: Tensor, grad: Tensor, padding: tuple[int, int]) -> T
     ph, pw = padding
     ty, tx = -(-ho // 6), -(-wo // 6)
     tiles = b * ty * tx
-    ka, kb, kg = _winograd_transforms(x.dtype, x.device)
-    # Output-gradient tiles [O, 36, tiles] (zero rows and columns past the edge add nothing) -> [O, 64, tiles].
+    a, bt, kg = _winograd_transforms(x.dtype, x.device)
+    # Output-gradient tiles [O, 6, 6, tiles] (zero rows and columns past the edge add nothing) -> [O, 64, tiles].
     g = F.pad(grad, (0, 6 * tx - wo, 0, 6 * ty - ho)).view(b, o, ty, 6, tx, 6)
-    u = torch.matmul(ka, g.permute(1, 3, 5, 0, 2, 4).reshape(o, 36, tiles))
-    # Overlapping 8x8 input tiles at stride 6 [I, 64, tiles] -> [I, 64, tiles].
+    u = _transform_tiles(a, g.permute(1, 3, 5, 0, 2, 4).reshape(o, 6, 6, tiles))
+    # Overlapping 8x8 input tiles at stride 6 [I, 8, 8, tiles] -> [I, 64, tiles].
     xp = F.pad(x, (pw, 6 * tx + 2 - w - pw, ph, 6 * ty + 2 - h - ph))
     st = xp.stride()
     cols = xp.as_strided((i, 8, 8, b, ty, tx), (st[1], st[2], st[3], st[0], 6 * st[2], 6 * st[3]))
-    v = torch.matmul(kb, cols.reshape(i, 64, tiles))
+    v = _transform_tiles(bt, cols.reshape(i, 8, 8, tiles))
     m = torch.bmm(u.permute(1, 0, 2), v.permute(1, 2, 0))  # [64, O, I]
     return torch.mm(kg, m.view(64, o * i)).view(3, 3, o, i).permute(2, 3, 0, 1).contiguous()
 

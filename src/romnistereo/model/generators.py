@@ -12,12 +12,13 @@ Camera order everywhere is front, right, back, left (cam1..cam4).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import torch
 from torch import Tensor, nn
 
-from romnistereo.model.sweep import NUM_CAMERAS
+from romnistereo.model.sweep import NUM_CAMERAS, SweepTable
 
 FRONT, RIGHT, BACK, LEFT = 0, 1, 2, 3
 
@@ -106,6 +107,12 @@ class VolumeGenerator(nn.Module):
         """
         raise NotImplementedError
 
+    def training_volumes(self, tables: list[list[Tensor]], sweep: SweepTable) -> tuple[Tensor, Tensor] | None:
+        """Optional fused training form: the four cameras' :meth:`fisheye_tables` (which require grad) -> (reference
+        [points, C], correlation <reference, target> / sqrt(C) [points]) for all ``sweep.points`` sphere points,
+        differentiable; None where it does not apply (the caller then gathers and calls :meth:`combine`)."""
+        return None
+
 
 def split_columns(table: Tensor, sizes: list[int]) -> list[Tensor]:
     """The leading column groups of ``table`` [..., K] of widths ``sizes`` (any remaining columns are dropped).
@@ -130,44 +137,95 @@ def _store(out: Tensor | None, op: Callable[..., Tensor], *args: Tensor) -> Tens
     return out.copy_(op(*args))
 
 
-class _OppositeBlend(torch.autograd.Function):
-    """The fused opposite-adaptive blend for training (float32): gathered tables first, second [q, n, K] holding
-    [S | P | ...] (C columns each) -> sigmoid(w2 . relu(P_1 + P_2 + b1) + b2) * (S_1 - S_2) + S_2, [q, n, C].
+#: Sphere points per chunk of the fused training pass (:class:`_OppositeVolumes`): its temporaries are four gathered
+#: [points, 2C] tables and the blends' products (paper size, C = 4, forward + backward: 2^13 1.48 s, 2^15 0.87,
+#: 2^17 0.70, 2^18 0.67, one chunk 0.72; per-chunk op overheads dominate below 2^16).
+TRAIN_CHUNK_POINTS = 1 << 17
 
-    Why not autograd of the plain ops: their backward would keep both whole tables (lerp keeps its inputs, which
-    are column groups of them: 300 MB at paper size, C = 4) and assemble each table's gradient from its column
-    groups' gradients with a concatenation (~70 ms a table). This keeps S_1 - S_2, the ReLU output and the
-    weight, and writes each table's gradient in place."""
 
-    @staticmethod
-    def forward(ctx, first: Tensor, second: Tensor, b1: Tensor, w2: Tensor, b2: Tensor, c: int) -> Tensor:  # noqa: ANN001
-        s1, p1 = first[..., :c], first[..., c : 2 * c]
-        s2, p2 = second[..., :c], second[..., c : 2 * c]
-        hidden = torch.add(p1, p2).add_(b1).relu_()
-        weight = torch.sigmoid(torch.matmul(hidden, w2).add_(b2))[..., None]
-        diff = s1 - s2
-        ctx.save_for_backward(diff, hidden, weight, w2)
-        ctx.c, ctx.widths = c, (first.shape[-1], second.shape[-1])
-        return torch.addcmul(s2, diff, weight)
+class _OppositeVolumes(torch.autograd.Function):
+    """Training (float32): the four fisheye tables [rows_cam, 2C] ([S | P], see ``OppositeAdaptive.fisheye_tables``)
+    -> the reference volume [points, C] and the correlation <reference, target> / sqrt(C) [points], gathered and
+    blended in chunks of :data:`TRAIN_CHUNK_POINTS` points.
+
+    A blend is sigmoid(w2 . relu(P_1 + P_2 + b1) + b2) * (S_1 - S_2) + S_2. Why one function instead of autograd
+    through gathers and blends: the gathered tables ([points, 2C], 79 MB each at paper size, C = 4) are never
+    stored, and neither are their gradients: the tables' gradients are sparse products of the sampling matrix
+    with [points, C] gradients, one per column group. It keeps the two volumes and, per blend, S_1 - S_2, the
+    ReLU output and the weight.
+    """
 
     @staticmethod
-    def backward(ctx, grad: Tensor):  # noqa: ANN001, ANN205
-        diff, hidden, weight, w2 = ctx.saved_tensors
-        c = ctx.c
-        # d out / d weight = diff; d weight / d logit = w (1 - w); ReLU passes where hidden > 0.
-        g_logit = (grad * diff).sum(-1, keepdim=True).mul_(weight * (1 - weight))  # [q, n, 1]
-        g_hidden = (g_logit * w2).mul_(hidden > 0)  # [q, n, C]
-        lead = grad.shape[:-1]
-        g_first = grad.new_zeros(*lead, ctx.widths[0]) if ctx.widths[0] > 2 * c else grad.new_empty(*lead, 2 * c)
-        g_second = grad.new_zeros(*lead, ctx.widths[1]) if ctx.widths[1] > 2 * c else grad.new_empty(*lead, 2 * c)
-        torch.mul(grad, weight, out=g_first[..., :c])
-        torch.sub(grad, g_first[..., :c], out=g_second[..., :c])
-        g_first[..., c : 2 * c] = g_hidden
-        g_second[..., c : 2 * c] = g_hidden
-        g_b1 = g_hidden.reshape(-1, c).sum(0) if ctx.needs_input_grad[2] else None
-        g_w2 = (g_logit * hidden).reshape(-1, c).sum(0) if ctx.needs_input_grad[3] else None
-        g_b2 = g_logit.sum().reshape(1) if ctx.needs_input_grad[4] else None
-        return g_first, g_second, g_b1, g_w2, g_b2, None
+    def forward(ctx, t_f: Tensor, t_r: Tensor, t_b: Tensor, t_l: Tensor,  # noqa: ANN001
+                b1_ref: Tensor, w2_ref: Tensor, b2_ref: Tensor, b1_tgt: Tensor, w2_tgt: Tensor, b2_tgt: Tensor,
+                sweep: SweepTable, c: int) -> tuple[Tensor, Tensor]:
+        points = sweep.points
+        new = t_f.new_empty
+        ref, tgt, corr = new(points, c), new(points, c), new(points)
+        saved = [(new(points, c), new(points, c), new(points)) for _ in range(2)]  # (diff, hidden, weight) per blend
+        blends = ((FRONT, BACK, ref, b1_ref, w2_ref, b2_ref), (RIGHT, LEFT, tgt, b1_tgt, w2_tgt, b2_tgt))
+        tables = (t_f, t_r, t_b, t_l)
+        scale = t_f.new_full((c,), 1 / math.sqrt(c))
+        for bound in sweep.chunk_bounds(TRAIN_CHUNK_POINTS):
+            s, e = bound[0], bound[1]
+            gathered = [sweep.gather(tables[cam], cam, s, e, (bound[2 + 2 * cam], bound[3 + 2 * cam]))
+                        for cam in range(NUM_CAMERAS)]
+            for (cam1, cam2, out, b1, w2, b2), (diff, hidden, weight) in zip(blends, saved):
+                first, second = gathered[cam1], gathered[cam2]
+                h, wt, d = hidden[s:e], weight[s:e], diff[s:e]
+                torch.add(first[:, c:], second[:, c:], out=h)
+                h.add_(b1).relu_()
+                torch.mv(h, w2, out=wt)
+                wt.add_(b2).sigmoid_()
+                torch.sub(first[:, :c], second[:, :c], out=d)
+                torch.addcmul(second[:, :c], d, wt[:, None], out=out[s:e])
+            torch.mv(ref[s:e] * tgt[s:e], scale, out=corr[s:e])
+        ctx.sweep, ctx.c = sweep, c
+        ctx.save_for_backward(ref, tgt, w2_ref, w2_tgt, *saved[0], *saved[1])
+        ctx.set_materialize_grads(False)  # an unused output's gradient stays None instead of a zero volume
+        return ref, corr
+
+    @staticmethod
+    def backward(ctx, g_ref: Tensor | None, g_corr: Tensor | None):  # noqa: ANN001, ANN205
+        ref, tgt, w2_ref, w2_tgt, *saved = ctx.saved_tensors
+        sweep, c = ctx.sweep, ctx.c
+        points = ref.shape[0]
+        new = ref.new_empty
+        # Per blend: the first camera's volume gradient G w, the second's G (1 - w), the hidden layer's gradient.
+        bufs = [(new(points, c), new(points, c), new(points, c)) for _ in range(2)]
+        params = [[torch.zeros_like(w2), torch.zeros_like(w2), w2.new_zeros(())] for w2 in (w2_ref, w2_tgt)]
+        ones = ref.new_ones(c)
+        inv = 1 / math.sqrt(c)
+        for s, e in ((b[0], b[1]) for b in sweep.chunk_bounds(TRAIN_CHUNK_POINTS)):
+            gc = g_corr[s:e, None] * inv if g_corr is not None else None
+            # d corr / d ref = tgt / sqrt(C), d corr / d tgt = ref / sqrt(C).
+            grad_ref = g_ref[s:e] if gc is None else gc * tgt[s:e] if g_ref is None else torch.addcmul(
+                g_ref[s:e], gc, tgt[s:e])
+            grad_tgt = gc * ref[s:e] if gc is not None else None
+            for k, (grad, w2) in enumerate(((grad_ref, w2_ref), (grad_tgt, w2_tgt))):
+                gw, grest, gh = (b[s:e] for b in bufs[k])
+                if grad is None:
+                    for t in (gw, grest, gh):
+                        t.zero_()
+                    continue
+                diff, hidden, weight = (t[s:e] for t in saved[3 * k : 3 * k + 3])
+                # d out / d weight = diff; d weight / d logit = w (1 - w); the ReLU passes where hidden > 0.
+                g_logit = torch.mv(grad * diff, ones).mul_(weight * (1 - weight))
+                torch.mul(g_logit[:, None], w2, out=gh)
+                gh.masked_fill_(hidden <= 0, 0)
+                torch.mul(grad, weight[:, None], out=gw)
+                torch.sub(grad, gw, out=grest)
+                g_b1, g_w2, g_b2 = params[k]
+                g_b1.add_(gh.sum(0))
+                g_w2.add_(torch.mv(hidden.t(), g_logit))
+                g_b2.add_(g_logit.sum())
+        grads: list[Tensor | None] = [None] * NUM_CAMERAS
+        for (cam1, cam2), (gw, grest, gh) in zip(((FRONT, BACK), (RIGHT, LEFT)), bufs):
+            for cam, g_s in ((cam1, gw), (cam2, grest)):
+                if ctx.needs_input_grad[cam]:
+                    grads[cam] = torch.cat([sweep.gather_transposed(g_s, cam), sweep.gather_transposed(gh, cam)], 1)
+        (b1r, w2r, b2r), (b1t, w2t, b2t) = params
+        return (*grads, b1r, w2r, b2r.reshape(1), b1t, w2t, b2t.reshape(1), None, None)
 
 
 def _check_volumes(volumes: list[Tensor]) -> None:
@@ -301,10 +359,6 @@ class OppositeAdaptive(VolumeGenerator):
         c = self.channels
         w2 = mlp.linear2.weight.flatten(1)[0]
         first_table, second_table = first[0], second[0]
-        if torch.is_grad_enabled() and first_table.dtype == torch.float32 and not torch.is_autocast_enabled(
-                first_table.device.type):
-            blended = _OppositeBlend.apply(first_table, second_table, self._fused_bias(mlp), w2, mlp.linear2.bias, c)
-            return blended if out is None else out.copy_(blended)
         (first_vol, first_proj), (second_vol, second_proj) = (split_columns(t, [c, c]) for t in (first_table,
                                                                                                  second_table))
         hidden = torch.add(first_proj, second_proj)
@@ -320,6 +374,15 @@ class OppositeAdaptive(VolumeGenerator):
         s_f, s_r, s_b, s_l = gathered
         return (self._blend(self.reference_mapping, s_f, s_b, reference_out),
                 self._blend(self.target_mapping, s_r, s_l))
+
+    def training_volumes(self, tables: list[list[Tensor]], sweep: SweepTable) -> tuple[Tensor, Tensor] | None:
+        if not (torch.is_grad_enabled() and all(t[0].dtype == torch.float32 for t in tables)) or \
+                torch.is_autocast_enabled(tables[0][0].device.type):
+            return None
+        blend_params = []
+        for mlp in (self.reference_mapping, self.target_mapping):
+            blend_params += [self._fused_bias(mlp), mlp.linear2.weight.flatten(1)[0], mlp.linear2.bias]
+        return _OppositeVolumes.apply(*(t[0] for t in tables), *blend_params, sweep, self.channels)
 
 
 class AllWeighting(VolumeGenerator):

@@ -352,6 +352,11 @@ class RomniStereo(nn.Module):
                 with amp():
                     tables = [gen.fisheye_tables(cam, sweep.feature_table(feats[bi, cam], cam), coords[cam])
                               for cam in range(cams)]
+                    fused_pass = gen.training_volumes(tables, sweep)
+                if fused_pass is not None:
+                    refs.append(fused_pass[0])
+                    corrs.append(fused_pass[1])
+                    continue
                 gathered = [[sweep_gather(t, sweep, cam).view(h * w, n, -1) for t in ts]
                             for cam, ts in enumerate(tables)]
                 with amp():
@@ -359,7 +364,9 @@ class RomniStereo(nn.Module):
                 ref, tgt = ref.float(), tgt.float()
                 refs.append(ref)
                 corrs.append(torch.linalg.vecdot(ref, tgt) / norm)
-            return torch.stack(refs).view(b, h, w, n, c), torch.stack(corrs).view(b, h, w, n)
+            # One sample: views, not a stacked copy.
+            stack = (lambda ts: ts[0][None]) if b == 1 else torch.stack
+            return stack(refs).view(b, h, w, n, c), stack(corrs).view(b, h, w, n)
 
         # Inference: fused in chunks of whole rays; only the reference volume and the correlation are stored.
         reference = feats.new_empty(b, h * w, n, c)

@@ -258,6 +258,15 @@ class SweepTable:
         return st
 
 
+    def gather_transposed(self, values: Tensor, cam: int) -> Tensor:
+        """The adjoint of :meth:`gather` over all points: [points, K] -> [rows, K] (the gradient of camera ``cam``'s
+        table; a sparse product)."""
+        st = self.transposed(cam)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*[Ss]parse.*")
+            return torch.sparse.mm(st, values.contiguous().to(st.dtype)).to(values.dtype)
+
+
 class _SweepGather(torch.autograd.Function):
     """out = S @ table (S: the sampling matrix of one camera); backward: S^T @ grad (a sparse CSR product)."""
 
@@ -268,10 +277,7 @@ class _SweepGather(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad: Tensor):  # noqa: ANN001, ANN205
-        st = ctx.sweep.transposed(ctx.cam)
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=".*[Ss]parse.*")
-            return torch.sparse.mm(st, grad.contiguous().to(st.dtype)).to(grad.dtype), None, None
+        return ctx.sweep.gather_transposed(grad, ctx.cam), None, None
 
 
 def sweep_gather(table: Tensor, sweep: SweepTable, cam: int) -> Tensor:
