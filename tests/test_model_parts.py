@@ -234,6 +234,32 @@ def test_corr_lookup_against_hand_computation() -> None:
     torch.testing.assert_close(out[0, 9:18].permute(1, 2, 0), official)
 
 
+def test_corr_lookup_gradient_matches_the_grid_sample_lookup() -> None:
+    """The lookup's hand-written backward (taps' gradients, one scatter into the shared buffer) gives the gradient
+    of the official grid_sample lookup (align_corners=True, zero padding) on every level."""
+    torch.manual_seed(0)
+    h, w, n, levels, radius = 2, 3, 16, 3, 2
+    corr = torch.randn(1, h, w, n, dtype=torch.float64, requires_grad=True)
+    index = torch.tensor([[-1.3, 0.0, 3.25], [7.5, 14.9, 17.0]], dtype=torch.float64).view(1, 1, h, w)
+    weights = torch.randn(1, levels * (2 * radius + 1), h, w, dtype=torch.float64)
+    out = CorrPyramid.from_correlation(corr, num_levels=levels, radius=radius)(index)
+    (got,) = torch.autograd.grad((out * weights).sum(), corr)
+
+    samples, level = [], corr
+    for lvl in range(levels):
+        if lvl > 0:
+            level = level[..., : level.shape[-1] // 2 * 2].unflatten(-1, (-1, 2)).mean(-1)
+        nl = level.shape[-1]
+        xs = index.reshape(h * w, 1, 1, 1) / 2**lvl + torch.arange(-radius, radius + 1, dtype=torch.float64).view(-1, 1)
+        grid = torch.cat([2 * xs / (nl - 1) - 1, torch.zeros_like(xs)], dim=-1)
+        sampled = F.grid_sample(level.reshape(h * w, 1, 1, nl), grid, align_corners=True)
+        samples.append(sampled.view(h, w, -1).permute(2, 0, 1))
+    official = torch.cat(samples)[None]
+    torch.testing.assert_close(out, official)
+    (expected,) = torch.autograd.grad((official * weights).sum(), corr)
+    torch.testing.assert_close(got, expected)
+
+
 def test_convex_upsampling_of_constant_field() -> None:
     torch.manual_seed(0)
     factor, h, w, value = 2, 5, 7, 3.5

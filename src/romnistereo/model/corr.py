@@ -11,12 +11,22 @@ from torch import Tensor
 from romnistereo.model.gradbank import GradientBank
 
 
-def _gather_taps(flat: Tensor, taps: Tensor) -> Tensor:
-    return torch.gather(flat, -1, taps)
+def _lookup(flat: Tensor, taps: Tensor, frac: Tensor) -> Tensor:
+    """flat [B, h, w, P], taps [B, h, w, L, T] long (T = 2r+2 integer taps per level), frac [B, h, w, L] ->
+    [B, h, w, L, T-1]: sample k lies between taps k and k+1, with the same fractional part for every k."""
+    vals = torch.gather(flat, -1, taps.flatten(-2)).view(taps.shape)
+    return torch.lerp(vals[..., :-1], vals[..., 1:], frac[..., None])
 
 
-def _gather_taps_backward(buffer: Tensor, grad: Tensor, taps: Tensor) -> None:
-    buffer.scatter_add_(-1, taps, grad)
+def _lookup_backward(buffer: Tensor, grad: Tensor, taps: Tensor, frac: Tensor) -> None:
+    # Each tap's gradient from the two samples beside it, then one scatter (the lerp of overlapping slices would
+    # zero-fill a full tap tensor per slice and add them).
+    weight = frac[..., None]
+    g = grad.new_empty(taps.shape)
+    torch.mul(grad, 1 - weight, out=g[..., :-1])
+    g[..., -1:].zero_()
+    g[..., 1:].addcmul_(grad, weight)
+    buffer.scatter_add_(-1, taps.flatten(-2), g.flatten(-2))
 
 
 class CorrPyramid:
@@ -110,8 +120,5 @@ class CorrPyramid:
         # Integer taps x0-r .. x0+r+1 of every level; -1 and n_l are that level's zero planes, beyond is clamped there.
         tap = torch.clamp(x0[..., None] + offsets, min=-1)
         tap = torch.minimum(tap, upper).add_(first)
-        vals = self._bank.read(_gather_taps, _gather_taps_backward, tap.view(b, h, w, levels * taps).long())
-        vals = vals.view(b, h, w, levels, taps)
-        # Sample k lies between taps k and k+1 with the same fractional part for every k.
-        out = torch.lerp(vals[..., :-1], vals[..., 1:], frac[..., None])
+        out = self._bank.read(_lookup, _lookup_backward, tap.long(), frac)
         return out.view(b, h, w, -1).permute(0, 3, 1, 2).contiguous()

@@ -211,8 +211,8 @@ class _OppositeVolumes(torch.autograd.Function):
                 diff, hidden, weight = (t[s:e] for t in saved[3 * k : 3 * k + 3])
                 # d out / d weight = diff; d weight / d logit = w (1 - w); the ReLU passes where hidden > 0.
                 g_logit = torch.mv(grad * diff, ones).mul_(weight * (1 - weight))
-                torch.mul(g_logit[:, None], w2, out=gh)
-                gh.masked_fill_(hidden <= 0, 0)
+                # ReLU's own backward kernel (a masked_fill_ of hidden <= 0 runs ~20x slower).
+                torch.ops.aten.threshold_backward.grad_input(g_logit[:, None] * w2, hidden, 0, grad_input=gh)
                 torch.mul(grad, weight[:, None], out=gw)
                 torch.sub(grad, gw, out=grest)
                 g_b1, g_w2, g_b2 = params[k]
