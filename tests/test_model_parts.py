@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
 import torch
 import torch.nn.functional as F
 from conftest import GENERATORS
+from torch import nn
 
 from romnistereo.model import (
     AdaptiveContext,
@@ -17,10 +19,12 @@ from romnistereo.model import (
     OppositeAdaptive,
     PanoConv2d,
     RomniStereo,
+    UnaryExtractor,
     ZeroContext,
     convex_upsample,
     sample_depth_linear,
     sequence_loss,
+    clbatchnorm,
     spherical_sweep,
 )
 
@@ -258,6 +262,53 @@ def test_corr_lookup_gradient_matches_the_grid_sample_lookup() -> None:
     torch.testing.assert_close(out, official)
     (expected,) = torch.autograd.grad((official * weights).sum(), corr)
     torch.testing.assert_close(got, expected)
+
+
+@pytest.mark.parametrize(("shape", "momentum"), [((3, 4, 10, 14), 0.1), ((1, 3, 5, 7), None), ((2, 8, 6, 6), 0.3)])
+def test_channels_last_batch_norm_matches_batchnorm2d(shape: tuple[int, ...], momentum: float | None) -> None:
+    """The tiled channels-last BatchNorm (extractor, CPU training) gives nn.BatchNorm2d's output, gradients and
+    running statistics over two steps, whatever the pixel count (5x7: one pixel a row) and the momentum."""
+    torch.manual_seed(0)
+    reference = nn.BatchNorm2d(shape[1], momentum=momentum)
+    with torch.no_grad():
+        reference.weight.uniform_(0.5, 1.5)
+        reference.bias.normal_()
+    ours = copy.deepcopy(reference)
+    for _ in range(2):
+        x = (torch.randn(shape) * 3 + 5).contiguous(memory_format=torch.channels_last).requires_grad_()
+        assert clbatchnorm.supports(x, ours) and not clbatchnorm.supports(x.detach().contiguous(), ours)
+        expected, got = reference(x), clbatchnorm.batch_norm(x, ours)
+        assert got.is_contiguous(memory_format=torch.channels_last)
+        torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+        g = torch.randn(shape)
+        for a, e in zip(torch.autograd.grad(got, [x, ours.weight, ours.bias], g),
+                        torch.autograd.grad(expected, [x, reference.weight, reference.bias], g)):
+            torch.testing.assert_close(a, e, rtol=1e-4, atol=1e-4)
+    for name in ("running_mean", "running_var", "num_batches_tracked"):
+        torch.testing.assert_close(getattr(ours, name), getattr(reference, name))
+
+
+def test_extractor_trains_channels_last_like_nchw() -> None:
+    """In training on CPU the extractor runs its few-channel layers channels-last (with the tiled BatchNorm): same
+    features, gradients and BatchNorm statistics as the plain NCHW layer loop."""
+    torch.manual_seed(0)
+    ours = UnaryExtractor(4).train()
+    plain = copy.deepcopy(ours)
+    images = torch.randn(2, 1, 64, 80)
+    feats = ours(images)
+    assert feats.is_contiguous(memory_format=torch.channels_last)
+    x = plain.layers[0](images)
+    for i in range(1, 17, 2):
+        x = plain.layers[i + 1](plain.layers[i](x), residual=x)
+    expected = plain.layers[17](x)
+    assert expected.is_contiguous()
+    torch.testing.assert_close(feats, expected, rtol=1e-4, atol=1e-4)
+    g = torch.randn_like(expected)
+    for a, e in zip(torch.autograd.grad(feats, list(ours.parameters()), g),
+                    torch.autograd.grad(expected, list(plain.parameters()), g)):
+        torch.testing.assert_close(a, e, rtol=1e-3, atol=1e-3)
+    for a, e in zip(ours.buffers(), plain.buffers()):
+        torch.testing.assert_close(a, e)
 
 
 def test_convex_upsampling_of_constant_field() -> None:

@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from romnistereo.model import fastconv
+from romnistereo.model import clbatchnorm, fastconv
 
 
 class ConvBNReLU(nn.Module):
@@ -45,7 +45,8 @@ class ConvBNReLU(nn.Module):
         """
         conv, bn = self.conv, self.bn
         if bn is not None and bn.training:
-            x = bn(self._conv(x, conv.weight, conv.bias))
+            x = self._conv(x, conv.weight, conv.bias)
+            x = clbatchnorm.batch_norm(x, bn) if clbatchnorm.supports(x, bn) else bn(x)
             if residual is not None:
                 x = x + residual
             return F.relu(x) if self.use_relu else x
@@ -121,6 +122,10 @@ class UnaryExtractor(nn.Module):
         ):
             return self._forward_cpu_inference(images)
         x = self.layers[0](images)
+        if x.device.type == "cpu" and not fastconv.would_use_winograd(x, self.layers[1].conv.weight):
+            # Few channels (no Winograd): oneDNN's channels-last kernels, whose backward is ~1.5x faster there
+            # (4 -> 4 3x3 at 4 x 384x400, in a training step: 24 vs 39 ms), with clbatchnorm's BatchNorm.
+            x = x.contiguous(memory_format=torch.channels_last)
         for i in range(1, 17, 2):
             x = self.layers[i + 1](self.layers[i](x), residual=x)
         return self.layers[17](x)

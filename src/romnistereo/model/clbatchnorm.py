@@ -1,0 +1,91 @@
+"""Training-mode BatchNorm for channels-last feature maps with few channels (the extractor's, CPU).
+
+Why. With 4-16 channels oneDNN's channels-last convs run forward + backward ~1.5x faster than NCHW ones on CPU,
+but PyTorch's channels-last BatchNorm kernels vectorise over the channels, so with 4 of them they run ~6x slower
+than the NCHW kernels (4 x 4 x 384x400: forward 23 vs 4 ms, backward 29 vs 2 ms). Here the per-channel sums and
+scalings run on a view of the [N, H, W, C] memory as rows of ``k * C`` values (k pixels), with the per-channel
+vectors tiled k times: every pass is then a plain vectorised pass over contiguous memory.
+
+Same statistics as ``nn.BatchNorm2d`` in training (biased variance to normalise, unbiased for the running
+variance, the module's momentum or cumulative average); the variance is computed from centred values (two passes),
+not as E[x^2] - mean^2.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+#: Pixels per row of the tiled view (at most): 16 pixels x 4 channels = 64 floats a row.
+MAX_TILE_PIXELS = 16
+
+
+def supports(x: Tensor, bn: nn.Module) -> bool:
+    """Whether :func:`batch_norm` applies: a BatchNorm2d in training mode with affine parameters and running
+    statistics, and a float32 CPU input [N, C, H, W] stored channels-last (and not also NCHW-contiguous)."""
+    return (isinstance(bn, nn.BatchNorm2d) and bn.training and bn.affine and bn.track_running_stats
+            and x.device.type == "cpu" and x.dtype == torch.float32 and x.dim() == 4
+            and x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous())
+
+
+def _tile_pixels(pixels: int) -> int:
+    k = MAX_TILE_PIXELS
+    while pixels % k:
+        k //= 2
+    return k
+
+
+class _TiledBatchNorm(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor, eps: float) -> tuple[Tensor, Tensor, Tensor]:  # noqa: ANN001
+        n, c, h, w = x.shape
+        pixels = n * h * w
+        k = _tile_pixels(pixels)
+        flat = x.permute(0, 2, 3, 1).reshape(-1, k * c)  # a view of the channels-last memory
+
+        def fold(row: Tensor) -> Tensor:  # [k*C] column sums -> [C] per-channel sums
+            return row.view(k, c).sum(0)
+
+        mean = fold(flat.sum(0)) / pixels
+        centred = flat - mean.repeat(k)
+        var = fold(centred.mul_(centred).sum(0)) / pixels
+        del centred
+        invstd = torch.rsqrt(var + eps)
+        scale = weight * invstd
+        shift = bias - mean * scale
+        out = torch.addcmul(shift.repeat(k), flat, scale.repeat(k))
+        ctx.save_for_backward(x, weight, mean, invstd)
+        ctx.k = k
+        ctx.mark_non_differentiable(mean, var)
+        return out.view(n, h, w, c).permute(0, 3, 1, 2), mean, var
+
+    @staticmethod
+    def backward(ctx, grad: Tensor, _g_mean: Tensor, _g_var: Tensor):  # noqa: ANN001, ANN205
+        x, weight, mean, invstd = ctx.saved_tensors
+        n, c, h, w = x.shape
+        pixels, k = n * h * w, ctx.k
+        flat = x.permute(0, 2, 3, 1).reshape(-1, k * c)
+        g = grad.contiguous(memory_format=torch.channels_last).permute(0, 2, 3, 1).reshape(-1, k * c)
+        sum_g = g.sum(0).view(k, c).sum(0)
+        sum_gx = (g * flat).sum(0).view(k, c).sum(0)
+        g_weight = invstd * (sum_gx - mean * sum_g)  # sum of grad * xhat
+        # dx = a g + b x + c, the BatchNorm input gradient with xhat = (x - mean) invstd expanded.
+        a = weight * invstd
+        b = -a * invstd * g_weight / pixels
+        c0 = -a * sum_g / pixels - b * mean
+        dx = torch.addcmul(c0.repeat(k), g, a.repeat(k)).addcmul_(flat, b.repeat(k))
+        return dx.view(n, h, w, c).permute(0, 3, 1, 2), g_weight, sum_g, None
+
+
+def batch_norm(x: Tensor, bn: nn.BatchNorm2d) -> Tensor:
+    """``bn(x)`` in training mode for a channels-last ``x`` [N, C, H, W] (see :func:`supports`): the normalised
+    output (channels-last), and ``bn``'s running statistics updated as ``nn.BatchNorm2d`` does."""
+    if bn.num_batches_tracked is not None:
+        bn.num_batches_tracked.add_(1)
+    factor = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
+    out, mean, var = _TiledBatchNorm.apply(x, bn.weight, bn.bias, bn.eps)
+    pixels = x.numel() // x.shape[1]
+    with torch.no_grad():
+        bn.running_mean.mul_(1 - factor).add_(mean, alpha=factor)
+        bn.running_var.mul_(1 - factor).add_(var * (pixels / max(pixels - 1, 1)), alpha=factor)
+    return out
