@@ -135,7 +135,7 @@ class UnaryExtractor(nn.Module):
         C = 8 on). Layout: where the 3x3 convs take the Winograd path (C >= 32), NCHW for them and channels-last
         for the dilated ones; otherwise channels-last throughout (oneDNN's channels-last 3x3 kernels are 12-35 %
         faster from 4 channels on). Returns channels-last [N, C, Hf, Wf], the layout the sweep tables want.
-        Not in training: channels-last weight gradients are 2x slower than NCHW's (BENCHMARKS.md)."""
+        (Training runs all cameras as one batch, channels-last too below the Winograd channel count.)"""
         out = images.new_empty(0)
         for n in range(images.shape[0]):
             x = self.layers[0](images[n : n + 1])

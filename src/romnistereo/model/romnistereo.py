@@ -95,8 +95,9 @@ class RomniStereo(nn.Module):
     form (all three built-in ones) the sweep is a precomputed bilinear gather (:class:`SweepTable`, cached per
     grid tensor, see :meth:`clear_sweep_cache`) that yields channels-last volumes; in inference the sweep, the
     volume generation and the correlation run fused in small chunks, so the four spherical volumes and the
-    target volume are never stored; the update block's 3x3 convs use Winograd (NNPACK) on CPU
-    (:mod:`romnistereo.model.fastconv`).
+    target volume are never stored, and so they do in training for generators with a fused training form
+    (:meth:`VolumeGenerator.training_volumes`: opposite adaptive weighting); the update block's 3x3 convs use
+    Winograd (NNPACK) on CPU (:mod:`romnistereo.model.fastconv`).
     """
 
     def __init__(
