@@ -246,8 +246,12 @@ def test_single_input_convs_match_torch(batch: int, cin: int, cout: int, k: int,
 
 
 @pytest.mark.parametrize("pad", [(1, 1), (1, 0), (0, 2)])
-def test_winograd_weight_gradient_matches_the_direct_one(pad: tuple[int, int]) -> None:
-    """Batch 2, sizes that are no multiple of the 6x6 tiles, asymmetric padding: against a float64 reference."""
+@pytest.mark.parametrize("tile_rows", [1, 2, 4])
+def test_winograd_weight_gradient_matches_the_direct_one(pad: tuple[int, int], tile_rows: int,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """Batch 2, sizes that are no multiple of the 6x6 tiles, asymmetric padding, the 3 tile rows in chunks of 1, 2
+    (the last one ragged) and 4: against a float64 reference."""
+    monkeypatch.setattr(fastconv, "WINOGRAD_WGRAD_TILE_ROWS", tile_rows)
     torch.manual_seed(0)
     x = torch.randn(2, 48, 13, 29)
     ho, wo = 13 + 2 * pad[0] - 2, 29 + 2 * pad[1] - 2

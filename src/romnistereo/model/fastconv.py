@@ -118,29 +118,43 @@ def _transform_tiles(m: Tensor, tiles: Tensor) -> Tensor:
     return torch.matmul(m, rows.view(c * 8, k, t)).view(c, 64, t)
 
 
+#: Rows of 6x6 output tiles per chunk of :func:`winograd_weight_grad` (paper size: 14 rows, 4 chunks): the tiles'
+#: transforms then stay a few MB (in-process A/B of a paper-size training step: 6.32 -> 6.26 s, and ~90 MB less
+#: transient memory at 128 -> 127).
+WINOGRAD_WGRAD_TILE_ROWS = 4
+
+
 def winograd_weight_grad(x: Tensor, grad: Tensor, padding: tuple[int, int]) -> Tensor:
     """The weight gradient of a 3x3, stride-1 conv: x [B, I, H, W] (its input), grad [B, O, Ho, Wo] (the gradient of
     its output, padding (ph, pw)) -> [O, I, 3, 3].
 
     Differentiating the F(6x6, 3x3) Winograd conv gives dW = G^T [sum over 6x6 tiles of (A dY A^T) * (B^T X B)] G
     (X: the 8x8 input tile under a 6x6 output tile): the tile transforms are separable products, the sum over
-    tiles is a batched product per transform point (64 GEMMs [O, tiles] x [tiles, I]): ~5x fewer multiplications
-    than the direct sum. Rounding: relative error ~1e-5 of the gradient's scale (fp32)."""
+    tiles is a batched product per transform point (64 GEMMs [O, tiles] x [tiles, I], accumulated over chunks of
+    :data:`WINOGRAD_WGRAD_TILE_ROWS` tile rows): ~5x fewer multiplications than the direct sum. Rounding: relative
+    error ~1e-5 of the gradient's scale (fp32)."""
     b, i, h, w = x.shape
     o, ho, wo = grad.shape[1:]
     ph, pw = padding
     ty, tx = -(-ho // 6), -(-wo // 6)
-    tiles = b * ty * tx
     a, bt, kg = _winograd_transforms(x.dtype, x.device)
-    # Output-gradient tiles [O, 6, 6, tiles] (zero rows and columns past the edge add nothing) -> [O, 64, tiles].
-    g = F.pad(grad, (0, 6 * tx - wo, 0, 6 * ty - ho)).view(b, o, ty, 6, tx, 6)
-    u = _transform_tiles(a, g.permute(1, 3, 5, 0, 2, 4).reshape(o, 6, 6, tiles))
-    # Overlapping 8x8 input tiles at stride 6 [I, 8, 8, tiles] -> [I, 64, tiles].
+    # Zero rows and columns past the edge of the output gradient add nothing; the input gets the conv's padding.
+    gp = F.pad(grad, (0, 6 * tx - wo, 0, 6 * ty - ho))
     xp = F.pad(x, (pw, 6 * tx + 2 - w - pw, ph, 6 * ty + 2 - h - ph))
-    st = xp.stride()
-    cols = xp.as_strided((i, 8, 8, b, ty, tx), (st[1], st[2], st[3], st[0], 6 * st[2], 6 * st[3]))
-    v = _transform_tiles(bt, cols.reshape(i, 8, 8, tiles))
-    m = torch.bmm(u.permute(1, 0, 2), v.permute(1, 2, 0))  # [64, O, I]
+    sg, sx = gp.stride(), xp.stride()
+    m = x.new_zeros(64, o, i)
+    for y0 in range(0, ty, WINOGRAD_WGRAD_TILE_ROWS):
+        rows = min(WINOGRAD_WGRAD_TILE_ROWS, ty - y0)
+        tiles = b * rows * tx
+        # Output-gradient tiles [O, 6, 6, tiles] -> [O, 64, tiles]; overlapping 8x8 input tiles at stride 6
+        # [I, 8, 8, tiles] -> [I, 64, tiles].
+        g = gp.as_strided((o, 6, 6, b, rows, tx), (sg[1], sg[2], sg[3], sg[0], 6 * sg[2], 6 * sg[3]),
+                          gp.storage_offset() + 6 * y0 * sg[2])
+        u = _transform_tiles(a, g.reshape(o, 6, 6, tiles).contiguous())
+        cols = xp.as_strided((i, 8, 8, b, rows, tx), (sx[1], sx[2], sx[3], sx[0], 6 * sx[2], 6 * sx[3]),
+                             xp.storage_offset() + 6 * y0 * sx[2])
+        v = _transform_tiles(bt, cols.reshape(i, 8, 8, tiles).contiguous())
+        m.baddbmm_(u.permute(1, 0, 2), v.permute(1, 2, 0))  # [64, O, I]
     return torch.mm(kg, m.view(64, o * i)).view(3, 3, o, i).permute(2, 3, 0, 1).contiguous()
 
 
