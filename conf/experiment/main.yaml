@@ -4,7 +4,7 @@
 # on the synthetic OmniThings, OmniHouse and Sunny test sets. Any other experiment= replaces this one.
 #
 # CPU-sized: the synthetic presets at 1/8 of the urban rig (96x100 fisheyes -> 32x128 panorama, N = 32) and 6
-# recurrent iterations, so ~950-1050 steps fit into 6.5 minutes. At the 1/4 default size (64x256, N = 64, 12 iterations)
+# recurrent iterations, so ~1050-1200 steps fit into 6.5 minutes. At the 1/4 default size (64x256, N = 64, 12 iterations)
 # only ~250 steps fit and the model stays at the constant predictor's error. C = 8 rather than the smallest C = 4:
 # fewer steps fit (~2.5 vs ~3.2 a second) but its 8-channel features learn to match sooner (OmniThings MAE 0.44
 # vs 0.53 of the constant predictor in this budget, at lr 2e-3). What was tried and measured is in the README
