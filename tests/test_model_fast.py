@@ -69,6 +69,21 @@ def test_fused_volumes_equal_the_classic_path(generator: str) -> None:
 
 
 @pytest.mark.parametrize("generator", sorted(GENERATORS))
+def test_training_with_a_frozen_extractor(generator: str) -> None:
+    """A frozen extractor (features that need no gradient) still trains the volume generator and the update block:
+    the fused volume pass takes its training form whenever the generator has parameters to learn."""
+    torch.manual_seed(0)
+    model = RomniStereo(base_channel=3, num_invdepth=16, iters=2, volume_generator=GENERATORS[generator]).train()
+    model.encoder.requires_grad_(False)
+    preds = model(torch.randn(1, 4, 1, 32, 40), grids_with_edge_cases())
+    sum(p.mean() for p in preds).backward()
+    assert all(p.grad is None for p in model.encoder.parameters())
+    assert model.update_block.gru.convz.weight.grad.abs().sum() > 0
+    for p in model.volume_gen.parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all()
+
+
+@pytest.mark.parametrize("generator", sorted(GENERATORS))
 def test_fused_volumes_in_many_chunks(generator: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """Chunks of 5 rays (the last one ragged) give the volumes of one pass."""
     import romnistereo.model.romnistereo as model_module

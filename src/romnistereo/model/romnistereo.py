@@ -346,8 +346,9 @@ class RomniStereo(nn.Module):
         columns = torch.arange(h * w, device=feats.device) % w
         norm = math.sqrt(c)
         coords = [sweep.coords(cam) for cam in range(cams)]
-        if torch.is_grad_enabled() and feats.requires_grad:
-            # Training: whole volumes through autograd (the gather's backward is a sparse S^T product).
+        if torch.is_grad_enabled() and (feats.requires_grad or any(p.requires_grad for p in gen.parameters())):
+            # Training (also with a frozen extractor: the generator's parameters still learn): whole volumes through
+            # autograd (the gather's backward is a sparse S^T product).
             refs, corrs = [], []
             for bi in range(b):
                 with amp():
