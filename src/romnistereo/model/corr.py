@@ -110,7 +110,6 @@ class CorrPyramid:
             ``grid_sample`` with ``align_corners=True`` and zero padding in the official code).
         """
         b, _, h, w = index.shape
-        levels, taps = self.num_levels, 2 * self.radius + 2
         # A NaN estimate (diverged training) reads zeros instead of an out-of-range gather; the loss check names it.
         pos = torch.nan_to_num(index[:, 0], nan=-1e4, posinf=1e4, neginf=-1e4)  # [B, h, w]
         scale, first, upper, offsets = self._consts(pos.device, pos.dtype)

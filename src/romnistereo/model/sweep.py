@@ -257,7 +257,6 @@ class SweepTable:
             self._transposed[cam] = st
         return st
 
-
     def gather_transposed(self, values: Tensor, cam: int) -> Tensor:
         """The adjoint of :meth:`gather` over all points: [points, K] -> [rows, K] (the gradient of camera ``cam``'s
         table; a sparse product)."""
