@@ -197,11 +197,13 @@ class _OppositeVolumes(torch.autograd.Function):
         ones = ref.new_ones(c)
         inv = 1 / math.sqrt(c)
         for s, e in ((b[0], b[1]) for b in sweep.chunk_bounds(TRAIN_CHUNK_POINTS)):
-            gc = g_corr[s:e, None] * inv if g_corr is not None else None
             # d corr / d ref = tgt / sqrt(C), d corr / d tgt = ref / sqrt(C).
-            grad_ref = g_ref[s:e] if gc is None else gc * tgt[s:e] if g_ref is None else torch.addcmul(
-                g_ref[s:e], gc, tgt[s:e])
-            grad_tgt = gc * ref[s:e] if gc is not None else None
+            grad_ref = g_ref[s:e] if g_ref is not None else None
+            grad_tgt = None
+            if g_corr is not None:
+                gc = g_corr[s:e, None] * inv
+                grad_ref = gc * tgt[s:e] if grad_ref is None else torch.addcmul(grad_ref, gc, tgt[s:e])
+                grad_tgt = gc * ref[s:e]
             for k, (grad, w2) in enumerate(((grad_ref, w2_ref), (grad_tgt, w2_tgt))):
                 gw, grest, gh = (b[s:e] for b in bufs[k])
                 if grad is None:

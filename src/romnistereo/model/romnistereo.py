@@ -213,7 +213,7 @@ class RomniStereo(nn.Module):
         fused = self.volume_gen.supports_fused and min(feats.shape[-2:]) >= 2
         if fused:
             fisheye = feats.view(b, NUM_CAMERAS, *feats.shape[1:])
-            if self.checkpoint_updates and torch.is_grad_enabled() and self.training and feats.requires_grad:
+            if self.checkpoint_updates and self.training and self._volumes_need_grad(feats):
                 reference, corr = torch.utils.checkpoint.checkpoint(self._volumes_fast, fisheye, grids, amp,
                                                                     use_reentrant=False)
             else:
@@ -330,6 +330,12 @@ class RomniStereo(nn.Module):
 
         return encode
 
+    def _volumes_need_grad(self, feats: Tensor) -> bool:
+        """Whether the volume stage must be differentiable: grad mode and features or generator parameters that need
+        a gradient (a frozen extractor still trains the generator)."""
+        return torch.is_grad_enabled() and (
+            feats.requires_grad or any(p.requires_grad for p in self.volume_gen.parameters()))
+
     def _volumes_fast(
         self, feats: Tensor, grids: Tensor, amp: Callable[[], contextlib.AbstractContextManager]
     ) -> tuple[Tensor, Tensor]:
@@ -346,9 +352,8 @@ class RomniStereo(nn.Module):
         columns = torch.arange(h * w, device=feats.device) % w
         norm = math.sqrt(c)
         coords = [sweep.coords(cam) for cam in range(cams)]
-        if torch.is_grad_enabled() and (feats.requires_grad or any(p.requires_grad for p in gen.parameters())):
-            # Training (also with a frozen extractor: the generator's parameters still learn): whole volumes through
-            # autograd (the gather's backward is a sparse S^T product).
+        if self._volumes_need_grad(feats):
+            # Training: whole volumes through autograd (the gather's backward is a sparse S^T product).
             refs, corrs = [], []
             for bi in range(b):
                 with amp():
