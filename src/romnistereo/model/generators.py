@@ -168,7 +168,7 @@ class _OppositeVolumes(torch.autograd.Function):
         scale = t_f.new_full((c,), 1 / math.sqrt(c))
         for bound in sweep.chunk_bounds(TRAIN_CHUNK_POINTS):
             s, e = bound[0], bound[1]
-            gathered = [sweep.gather(tables[cam], cam, s, e, (bound[2 + 2 * cam], bound[3 + 2 * cam]))
+            gathered = [sweep.gather(tables[cam], cam, s, e, sweep.chunk_entries(bound, cam))
                         for cam in range(NUM_CAMERAS)]
             for (cam1, cam2, out, b1, w2, b2), (diff, hidden, weight) in zip(blends, saved):
                 first, second = gathered[cam1], gathered[cam2]

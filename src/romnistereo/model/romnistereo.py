@@ -389,7 +389,7 @@ class RomniStereo(nn.Module):
             for bound in bounds:
                 s, e = bound[0], bound[1]
                 q0, q1 = s // n, e // n
-                gathered = [sweep.gather_many(ts, cam, s, e, (bound[2 + 2 * cam], bound[3 + 2 * cam]))
+                gathered = [sweep.gather_many(ts, cam, s, e, sweep.chunk_entries(bound, cam))
                             for cam, ts in enumerate(tables)]
                 gathered = [[g.view(q1 - q0, n, -1) for g in gs] for gs in gathered]
                 with amp():

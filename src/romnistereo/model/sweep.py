@@ -208,6 +208,11 @@ class SweepTable:
             ]
         return self._bounds[points_per_chunk]
 
+    @staticmethod
+    def chunk_entries(bound: list[int], cam: int) -> tuple[int, int]:
+        """Camera ``cam``'s entry range in a :meth:`chunk_bounds` row (for the ``entries`` of :meth:`gather`)."""
+        return bound[2 + 2 * cam], bound[3 + 2 * cam]
+
     def _entries(self, cam: int, first: int, last: int) -> tuple[Tensor, Tensor]:
         """Corner rows and weights of entries ``first:last`` (multiples of 4) of camera ``cam``: flat int32/float32."""
         k0, k1 = first // _CORNERS, last // _CORNERS
