@@ -189,44 +189,53 @@ class _OppositeVolumes(torch.autograd.Function):
     def backward(ctx, g_ref: Tensor | None, g_corr: Tensor | None):  # noqa: ANN001, ANN205
         ref, tgt, w2_ref, w2_tgt, *saved = ctx.saved_tensors
         sweep, c = ctx.sweep, ctx.c
-        points = ref.shape[0]
-        new = ref.new_empty
-        # Per blend: the first camera's volume gradient G w, the second's G (1 - w), the hidden layer's gradient.
-        bufs = [(new(points, c), new(points, c), new(points, c)) for _ in range(2)]
-        params = [[torch.zeros_like(w2), torch.zeros_like(w2), w2.new_zeros(())] for w2 in (w2_ref, w2_tgt)]
-        ones = ref.new_ones(c)
+        bounds = [(b[0], b[1]) for b in sweep.chunk_bounds(TRAIN_CHUNK_POINTS)]
         inv = 1 / math.sqrt(c)
-        for s, e in ((b[0], b[1]) for b in sweep.chunk_bounds(TRAIN_CHUNK_POINTS)):
-            # d corr / d ref = tgt / sqrt(C), d corr / d tgt = ref / sqrt(C).
-            grad_ref = g_ref[s:e] if g_ref is not None else None
-            grad_tgt = None
-            if g_corr is not None:
-                gc = g_corr[s:e, None] * inv
-                grad_ref = gc * tgt[s:e] if grad_ref is None else torch.addcmul(grad_ref, gc, tgt[s:e])
-                grad_tgt = gc * ref[s:e]
-            for k, (grad, w2) in enumerate(((grad_ref, w2_ref), (grad_tgt, w2_tgt))):
-                gw, grest, gh = (b[s:e] for b in bufs[k])
-                if grad is None:
-                    for t in (gw, grest, gh):
-                        t.zero_()
-                    continue
-                diff, hidden, weight = (t[s:e] for t in saved[3 * k : 3 * k + 3])
-                # d out / d weight = diff; d weight / d logit = w (1 - w); the ReLU passes where hidden > 0.
-                g_logit = torch.mv(grad * diff, ones).mul_(weight * (1 - weight))
-                # ReLU's own backward kernel (a masked_fill_ of hidden <= 0 runs ~20x slower).
-                torch.ops.aten.threshold_backward.grad_input(g_logit[:, None] * w2, hidden, 0, grad_input=gh)
-                torch.mul(grad, weight[:, None], out=gw)
-                torch.sub(grad, gw, out=grest)
-                g_b1, g_w2, g_b2 = params[k]
-                g_b1.add_(gh.sum(0))
-                g_w2.add_(torch.mv(hidden.t(), g_logit))
-                g_b2.add_(g_logit.sum())
+
+        def output_grad(k: int, s: int, e: int) -> Tensor | None:
+            """The gradient of blend k's output (reference, target) at points s:e; d corr / d ref = tgt / sqrt(C),
+            d corr / d tgt = ref / sqrt(C)."""
+            own = g_ref[s:e] if k == 0 and g_ref is not None else None
+            if g_corr is None:
+                return own
+            gc = g_corr[s:e, None] * inv
+            other = (tgt, ref)[k][s:e]
+            return gc * other if own is None else torch.addcmul(own, gc, other)
+
+        # One blend at a time, in two full-size buffers: first (first camera's volume gradient G w, the hidden
+        # layer's gradient), then the first buffer again for the second camera's G (1 - w). (Three buffers for
+        # both blends at once were 236 MB at paper size, C = 4, on top of the backward pass's peak.)
         grads: list[Tensor | None] = [None] * NUM_CAMERAS
-        for (cam1, cam2), (gw, grest, gh) in zip(((FRONT, BACK), (RIGHT, LEFT)), bufs):
-            for cam, g_s in ((cam1, gw), (cam2, grest)):
-                if ctx.needs_input_grad[cam]:
-                    grads[cam] = torch.cat([sweep.gather_transposed(g_s, cam), sweep.gather_transposed(gh, cam)], 1)
-        (b1r, w2r, b2r), (b1t, w2t, b2t) = params
+        params: list[Tensor] = []
+        ones = ref.new_ones(c)
+        for k, ((cam1, cam2), w2) in enumerate((((FRONT, BACK), w2_ref), ((RIGHT, LEFT), w2_tgt))):
+            diff, hidden, weight = saved[3 * k : 3 * k + 3]
+            g_b1, g_w2, g_b2 = torch.zeros_like(w2), torch.zeros_like(w2), w2.new_zeros(())
+            if g_corr is None and (k == 1 or g_ref is None):  # this blend's output has no gradient
+                params += [g_b1, g_w2, g_b2]
+                continue
+            g_vol, g_hid = ref.new_empty(ref.shape), ref.new_empty(ref.shape)
+            for s, e in bounds:
+                grad = output_grad(k, s, e)
+                d, h, wt = diff[s:e], hidden[s:e], weight[s:e]
+                # d out / d weight = diff; d weight / d logit = w (1 - w); the ReLU passes where hidden > 0.
+                g_logit = torch.mv(grad * d, ones).mul_(wt * (1 - wt))
+                # ReLU's own backward kernel (a masked_fill_ of hidden <= 0 runs ~20x slower).
+                gh = torch.ops.aten.threshold_backward.grad_input(g_logit[:, None] * w2, h, 0, grad_input=g_hid[s:e])
+                torch.mul(grad, wt[:, None], out=g_vol[s:e])
+                g_b1.add_(gh.sum(0))
+                g_w2.add_(torch.mv(h.t(), g_logit))
+                g_b2.add_(g_logit.sum())
+            params += [g_b1, g_w2, g_b2]
+            hid = [sweep.gather_transposed(g_hid, cam) if ctx.needs_input_grad[cam] else None for cam in (cam1, cam2)]
+            if ctx.needs_input_grad[cam1]:
+                grads[cam1] = torch.cat([sweep.gather_transposed(g_vol, cam1), hid[0]], 1)
+            del g_hid
+            if ctx.needs_input_grad[cam2]:
+                for s, e in bounds:
+                    torch.sub(output_grad(k, s, e), g_vol[s:e], out=g_vol[s:e])  # G (1 - w) = G - G w
+                grads[cam2] = torch.cat([sweep.gather_transposed(g_vol, cam2), hid[1]], 1)
+        b1r, w2r, b2r, b1t, w2t, b2t = params
         return (*grads, b1r, w2r, b2r.reshape(1), b1t, w2t, b2t.reshape(1), None, None)
 
 
