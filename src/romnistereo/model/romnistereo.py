@@ -354,6 +354,7 @@ class RomniStereo(nn.Module):
         coords = [sweep.coords(cam) for cam in range(cams)]
         if self._volumes_need_grad(feats):
             # Training: whole volumes through autograd (the gather's backward is a sparse S^T product).
+            sweep.build_transposed()
             refs, corrs = [], []
             for bi in range(b):
                 with amp():

@@ -262,6 +262,13 @@ class SweepTable:
             self._transposed[cam] = st
         return st
 
+    def build_transposed(self) -> None:
+        """Build every camera's :meth:`transposed` matrix now (training calls it before its first backward pass:
+        the build's temporaries, ~300 MB per camera at paper size, then come and go while little else is held,
+        instead of inside the first backward pass, where they added to its peak)."""
+        for cam in range(NUM_CAMERAS):
+            self.transposed(cam)
+
     def gather_transposed(self, values: Tensor, cam: int) -> Tensor:
         """The adjoint of :meth:`gather` over all points: [points, K] -> [rows, K] (the gradient of camera ``cam``'s
         table; a sparse product)."""
