@@ -16,6 +16,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from romnistereo.model.recompute import CheapRecompute
+
 #: Pixels per row of the tiled view (at most): 16 pixels x 4 channels = 64 floats a row.
 MAX_TILE_PIXELS = 16
 
@@ -35,9 +37,22 @@ def _tile_pixels(pixels: int) -> int:
     return k
 
 
+def _normalise(x: Tensor, scale: Tensor, shift: Tensor, k: int, relu: bool) -> Tensor:
+    """scale * x + shift per channel (then ReLU) on the tiled view of the channels-last ``x``; channels-last out."""
+    n, c, h, w = x.shape
+    out = torch.addcmul(shift.repeat(k), x.permute(0, 2, 3, 1).reshape(-1, k * c), scale.repeat(k))
+    if relu:
+        out.relu_()
+    return out.view(n, h, w, c).permute(0, 3, 1, 2)
+
+
 class _TiledBatchNorm(torch.autograd.Function):
+    """BatchNorm (then, with ``relu``, a ReLU) of a channels-last x; keeps x and the statistics, not the output (the
+    ReLU's mask is recomputed from them)."""
+
     @staticmethod
-    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor, eps: float) -> tuple[Tensor, Tensor, Tensor]:  # noqa: ANN001
+    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor, eps: float,  # noqa: ANN001
+                relu: bool) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         n, c, h, w = x.shape
         pixels = n * h * w
         k = _tile_pixels(pixels)
@@ -53,17 +68,19 @@ class _TiledBatchNorm(torch.autograd.Function):
         invstd = torch.rsqrt(var + eps)
         scale = weight * invstd
         shift = bias - mean * scale
-        out = torch.addcmul(shift.repeat(k), flat, scale.repeat(k))
-        ctx.save_for_backward(x, weight, mean, invstd)
-        ctx.k = k
-        ctx.mark_non_differentiable(mean, var)
-        return out.view(n, h, w, c).permute(0, 3, 1, 2), mean, var
+        out = _normalise(x, scale, shift, k, relu)
+        ctx.save_for_backward(x, weight, mean, invstd, scale, shift)
+        ctx.k, ctx.relu = k, relu
+        ctx.mark_non_differentiable(mean, var, scale, shift)
+        return out, mean, var, scale, shift
 
     @staticmethod
-    def backward(ctx, grad: Tensor, _g_mean: Tensor, _g_var: Tensor):  # noqa: ANN001, ANN205
-        x, weight, mean, invstd = ctx.saved_tensors
+    def backward(ctx, grad: Tensor, *_stat_grads: Tensor):  # noqa: ANN001, ANN205
+        x, weight, mean, invstd, scale, shift = ctx.saved_tensors
         n, c, h, w = x.shape
         pixels, k = n * h * w, ctx.k
+        if ctx.relu:
+            grad = torch.ops.aten.threshold_backward(grad, _normalise(x, scale, shift, k, True), 0)
         flat = x.permute(0, 2, 3, 1).reshape(-1, k * c)
         g = grad.contiguous(memory_format=torch.channels_last).permute(0, 2, 3, 1).reshape(-1, k * c)
         sum_g = g.sum(0).view(k, c).sum(0)
@@ -74,18 +91,21 @@ class _TiledBatchNorm(torch.autograd.Function):
         b = -a * invstd * g_weight / pixels
         c0 = -a * sum_g / pixels - b * mean
         dx = torch.addcmul(c0.repeat(k), g, a.repeat(k)).addcmul_(flat, b.repeat(k))
-        return dx.view(n, h, w, c).permute(0, 3, 1, 2), g_weight, sum_g, None
+        return dx.view(n, h, w, c).permute(0, 3, 1, 2), g_weight, sum_g, None, None
 
 
-def batch_norm(x: Tensor, bn: nn.BatchNorm2d) -> Tensor:
-    """``bn(x)`` in training mode for a channels-last ``x`` [N, C, H, W] (see :func:`supports`): the normalised
-    output (channels-last), and ``bn``'s running statistics updated as ``nn.BatchNorm2d`` does."""
+def batch_norm(x: Tensor, bn: nn.BatchNorm2d, relu: bool = False, rc: CheapRecompute | None = None) -> Tensor:
+    """``bn(x)`` (then, with ``relu``, a ReLU) in training mode for a channels-last ``x`` [N, C, H, W] (see
+    :func:`supports`): the normalised output (channels-last), and ``bn``'s running statistics updated as
+    ``nn.BatchNorm2d`` does. With ``rc``, later savings of the output in its scope recompute it from ``x``."""
     if bn.num_batches_tracked is not None:
         bn.num_batches_tracked.add_(1)
     factor = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
-    out, mean, var = _TiledBatchNorm.apply(x, bn.weight, bn.bias, bn.eps)
+    out, mean, var, scale, shift = _TiledBatchNorm.apply(x, bn.weight, bn.bias, bn.eps, relu)
     pixels = x.numel() // x.shape[1]
     with torch.no_grad():
         bn.running_mean.mul_(1 - factor).add_(mean, alpha=factor)
         bn.running_var.mul_(1 - factor).add_(var * (pixels / max(pixels - 1, 1)), alpha=factor)
+    if rc is not None:
+        rc.recompute_as(out, _normalise, x, scale, shift, _tile_pixels(pixels), relu)
     return out

@@ -90,6 +90,12 @@ class RomniStereo(nn.Module):
             the extractor during the backward pass instead of keeping their activations
             (``torch.utils.checkpoint``; the BatchNorm statistics are still updated once a step): at paper size,
             C = 4, peak memory 3.3 -> 2.0 GB (official: 3.7) for ~30 % more time per step (BENCHMARKS.md).
+        recompute_cheap: in training, keep no copy of the activations that are cheap to recompute, and recompute
+            them in the backward pass (:mod:`romnistereo.model.recompute`): the update block's input
+            concatenation, the hidden layers of its residual and mask heads and of its motion encoder's first
+            convs (8 -> 128 3x3, 36 -> 64 1x1, 1 -> 64 7x7), and the extractor's inner BatchNorm + ReLU outputs.
+            The gradients are bit for bit the same; at paper size, C = 4, peak memory ~3.2 -> ~2.4 GB for a few
+            percent more time per step (BENCHMARKS.md). Off under ``checkpoint_updates``, which recomputes all.
 
     Implementation notes (see BENCHMARKS.md for the measurements): for volume generators with a channels-last
     form (all three built-in ones) the sweep is a precomputed bilinear gather (:class:`SweepTable`, cached per
@@ -117,6 +123,7 @@ class RomniStereo(nn.Module):
         seam_padding: SeamPadding = "zeros",
         precision: Precision = "fp32",
         checkpoint_updates: bool = False,
+        recompute_cheap: bool = True,
     ) -> None:
         super().__init__()
         if seam_padding not in ("zeros", "circular"):
@@ -125,6 +132,7 @@ class RomniStereo(nn.Module):
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         self.precision = precision
         self.checkpoint_updates = checkpoint_updates
+        self.recompute_cheap = recompute_cheap
         self._sweep_tables: OrderedDict[tuple, tuple[Tensor, int, SweepTable]] = OrderedDict()
         self._warned_bf16 = False
         self.base_channel = base_channel
@@ -208,7 +216,7 @@ class RomniStereo(nn.Module):
                                                       use_reentrant=False)
         else:
             with amp():
-                feats = self.encoder(imgs.flatten(0, 1))
+                feats = self.encoder(imgs.flatten(0, 1), recompute_cheap=self.recompute_cheap and self.training)
         feats = feats.float()
         fused = self.volume_gen.supports_fused and min(feats.shape[-2:]) >= 2
         if fused:
@@ -272,7 +280,9 @@ class RomniStereo(nn.Module):
     def _update(self, amp: Callable[[], contextlib.AbstractContextManager], net: Tensor, inp: Tensor, corr: Tensor,
                 index: Tensor, no_upsample: bool) -> tuple[Tensor, Tensor, Tensor | None]:
         with amp():
-            return self.update_block(net, inp, corr, index, no_upsample=no_upsample)
+            # (Under checkpoint_updates everything is recomputed already; its own saved-tensor hooks must rule.)
+            cheap = self.recompute_cheap and not (self.checkpoint_updates and self.training)
+            return self.update_block(net, inp, corr, index, no_upsample=no_upsample, recompute_cheap=cheap)
 
     # -- precision -------------------------------------------------------------------------------------------
 

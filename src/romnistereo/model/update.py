@@ -14,6 +14,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from romnistereo.model import fastconv
+from romnistereo.model.recompute import CheapRecompute, cheap
 
 SeamPadding = Literal["zeros", "circular"]
 
@@ -57,8 +58,12 @@ class DepthHead(nn.Module):
         self.conv1 = PanoConv2d(input_dim, hidden_dim, 3, 1, seam_padding)
         self.conv2 = PanoConv2d(hidden_dim, output_dim, 3, 1, seam_padding)
 
-    def forward(self, x: Tensor) -> Tensor:
-        return self.conv2(torch.relu(self.conv1(x)))
+    def forward(self, x: Tensor, rc: CheapRecompute | None = None) -> Tensor:
+        # The 128-channel hidden layer is recomputed from the 2C-channel input in training (see ``rc``).
+        return self.conv2(cheap(rc, self._hidden, x))
+
+    def _hidden(self, x: Tensor) -> Tensor:
+        return torch.relu_(self.conv1(x))
 
 
 #: Largest hidden state (2C) for which the GRU runs its three gates as one conv (see :meth:`ConvGRU.forward`).
@@ -75,11 +80,12 @@ class ConvGRU(nn.Module):
         self.convr = PanoConv2d(hidden_dim + input_dim, hidden_dim, kernel_size, pad, seam_padding)
         self.convq = PanoConv2d(hidden_dim + input_dim, hidden_dim, kernel_size, pad, seam_padding)
 
-    def forward(self, h: Tensor, x: Tensor | list[Tensor]) -> Tensor:
-        """``x`` may be given as a list of parts whose channel concatenation is the input (saves a copy)."""
+    def forward(self, h: Tensor, x: Tensor | list[Tensor], rc: CheapRecompute | None = None) -> Tensor:
+        """``x`` may be given as a list of parts whose channel concatenation is the input (saves a copy). With
+        ``rc``, training keeps the parts instead of their concatenation (re-concatenated for the backward pass)."""
         parts = list(x) if isinstance(x, (list, tuple)) else [x]
         hidden = h.shape[1]
-        hx = torch.cat([h, *parts], dim=1)
+        hx = cheap(rc, _cat_channels, h, *parts)
         zq, wq = self.convz, self.convq.weight
         if hidden <= FUSED_GATES_MAX_HIDDEN:
             # convq(cat[r*h, x]) = convq_h(r*h) + convq_x(x), and convq_x reads the same input as convz and convr,
@@ -102,6 +108,10 @@ class ConvGRU(nn.Module):
         return torch.lerp(h, q.to(h.dtype), z.to(h.dtype))  # (1 - z) * h + z * q in one pass
 
 
+def _cat_channels(*parts: Tensor) -> Tensor:
+    return torch.cat(parts, dim=1)
+
+
 class MotionEncoder(nn.Module):
     """Encodes the sampled correlation and the current estimate into 128 motion channels.
 
@@ -119,17 +129,37 @@ class MotionEncoder(nn.Module):
     def forward(self, corr: Tensor, index: Tensor) -> Tensor:
         return torch.cat(self.features(corr, index), dim=1)
 
-    def features(self, corr: Tensor, index: Tensor) -> list[Tensor]:
-        """The output as its two parts [127 features, index] (concatenated by :meth:`forward`)."""
+    def features(self, corr: Tensor, index: Tensor, rc: CheapRecompute | None = None) -> list[Tensor]:
+        """The output as its two parts [127 features, index] (concatenated by :meth:`forward`). With ``rc``, the
+        first layers' outputs (a 1x1 conv of the lookups, a 7x7 conv of the index) are recomputed in training."""
         # In-place ReLUs on fresh conv outputs: conv backward does not need its output, ReLU's uses its own. The
         # two branches' last ReLU runs on their concatenation, so that training keeps one copy of it, not two.
-        cor = self.convc2(F.relu(self.convc1(corr), inplace=True))
-        dep = self.convd2(F.relu(self.convd1(index), inplace=True))
+        cor = self.convc2(cheap(rc, self._corr_layer, corr))
+        dep = self.convd2(cheap(rc, self._index_layer, index))
         out = F.relu(self.conv(F.relu(torch.cat([cor, dep], dim=1), inplace=True)), inplace=True)
         return [out, index]
 
+    def _corr_layer(self, corr: Tensor) -> Tensor:
+        return F.relu(self.convc1(corr), inplace=True)
+
+    def _index_layer(self, index: Tensor) -> Tensor:
+        return F.relu(self.convd1(index), inplace=True)
+
 
 MOTION_CHANNELS = 128
+
+
+class MaskHead(nn.Sequential):
+    """The convex-upsampling mask head: hidden [B, 2C, h, w] -> 3x3 conv -> ReLU -> 1x1 conv -> [B, 9 f^2, h, w].
+
+    A ``Sequential`` (state_dict keys ``mask.0`` / ``mask.2`` as the official head) whose hidden layer is
+    recomputed in training with ``rc`` (:mod:`romnistereo.model.recompute`)."""
+
+    def forward(self, x: Tensor, rc: CheapRecompute | None = None) -> Tensor:
+        return self[2](cheap(rc, self._hidden, x))
+
+    def _hidden(self, x: Tensor) -> Tensor:
+        return self[1](self[0](x))
 
 
 class UpdateBlock(nn.Module):
@@ -156,25 +186,28 @@ class UpdateBlock(nn.Module):
         self.encoder = MotionEncoder(corr_planes, seam_padding)
         self.gru = ConvGRU(hidden_dim, MOTION_CHANNELS + context_dim, seam_padding=seam_padding)
         self.depth_head = DepthHead(hidden_dim, hidden_dim=128, output_dim=1, seam_padding=seam_padding)
-        self.mask = nn.Sequential(
+        self.mask = MaskHead(
             PanoConv2d(hidden_dim, 128, 3, 1, seam_padding),
             nn.ReLU(inplace=True),
             PanoConv2d(128, factor**2 * 9, 1, 0, seam_padding),
         )
 
     def forward(
-        self, net: Tensor, inp: Tensor, corr: Tensor, index: Tensor, no_upsample: bool = False
+        self, net: Tensor, inp: Tensor, corr: Tensor, index: Tensor, no_upsample: bool = False,
+        recompute_cheap: bool = False,
     ) -> tuple[Tensor, Tensor, Tensor | None]:
         """Args: net [B, 2C, h, w] hidden; inp [B, C, h, w] context; corr [B, levels*(2r+1), h, w];
-        index [B, 1, h, w] current estimate (half-sweep units).
+        index [B, 1, h, w] current estimate (half-sweep units); recompute_cheap: in grad mode, keep no copy of
+        the activations that are cheap to recompute (:mod:`romnistereo.model.recompute`; same gradients).
 
         Returns (new hidden [B, 2C, h, w], delta index [B, 1, h, w], upsampling mask
         [B, 9*factor^2, h, w] scaled by 0.25, or None with ``no_upsample``).
         """
-        motion = self.encoder.features(corr, index)
-        net = self.gru(net, [inp, *motion])
-        delta = self.depth_head(net)
-        if no_upsample:
-            return net, delta, None
-        # Scale the mask to balance gradients (RAFT).
-        return net, delta, 0.25 * self.mask(net)
+        with CheapRecompute(recompute_cheap) as rc:
+            motion = self.encoder.features(corr, index, rc)
+            net = self.gru(net, [inp, *motion], rc)
+            delta = self.depth_head(net, rc)
+            if no_upsample:
+                return net, delta, None
+            # Scale the mask to balance gradients (RAFT).
+            return net, delta, 0.25 * self.mask(net, rc)

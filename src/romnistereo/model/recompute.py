@@ -1,0 +1,163 @@
+"""Training-time memory: keep no copy of activations that are cheap to recompute.
+
+Autograd keeps every tensor a backward formula needs until the backward pass reaches it. Some of those tensors
+cost far more memory than time: a concatenation of tensors that are kept anyway (the GRU's input), or the ReLU
+output of a conv with few input channels (the residual and mask heads read the 2C = 8 hidden channels and keep
+128). Within a :class:`CheapRecompute` scope, :meth:`CheapRecompute.cheap` runs such a function and arranges that
+every saving of its output, by the ops inside it and by later ops of the scope, keeps the function's (detached)
+inputs and a way to recompute it instead; the backward pass recomputes it once, when it first needs it, and
+keeps the recomputed tensor only while some backward node still refers to it.
+
+    with CheapRecompute() as rc:                     # saved_tensors_hooks for the scope
+        a = rc.cheap(lambda x: relu(conv1(x)), net)  # a is not kept; net is (conv1 keeps it anyway)
+        out = conv2(a)                               # conv2's save of a is a recipe too
+
+The recomputation runs the same function on the same inputs, without autograd, so it gives the same tensor as
+the forward pass (the same kernels; any kernel choice that depends on grad mode must not change the values).
+Outside grad mode, or when the scope is disabled, ``cheap`` is a plain call and no hooks are installed.
+
+Use it only for functions without side effects (no BatchNorm running statistics, no randomness) whose inputs are
+not modified in place afterwards: the recipe replaces autograd's own check that a saved tensor was not changed.
+"""
+
+from __future__ import annotations
+
+import weakref
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from torch import Tensor
+
+
+class _Recipe:
+    """How to rebuild one tensor: ``fn(*inputs)`` without autograd, under the autocast state of the forward pass;
+    the result is shared by all its uses."""
+
+    __slots__ = ("fn", "inputs", "_device", "_autocast", "_layout", "_value")
+
+    def __init__(self, fn: Callable[..., Tensor], inputs: tuple[Any, ...], out: Tensor) -> None:
+        self.fn = fn
+        # Detached, so that the recipe (held by autograd nodes) holds no graph: no reference cycle through them.
+        self.inputs = tuple(x.detach() if isinstance(x, Tensor) else x for x in inputs)
+        device = out.device.type
+        self._device = device
+        self._autocast = (torch.is_autocast_enabled(device), torch.get_autocast_dtype(device))
+        self._layout = (tuple(out.shape), out.stride(), out.dtype)
+        self._value: Tensor | None = None
+
+    def value(self) -> Tensor:
+        if self._value is None:
+            enabled, dtype = self._autocast
+            with torch.no_grad(), torch.autocast(self._device, dtype=dtype, enabled=enabled):
+                value = self.fn(*self.inputs)
+            layout = (tuple(value.shape), value.stride(), value.dtype)
+            if layout != self._layout:
+                raise RuntimeError(f"recomputing a saved activation with {self.fn!r} gave shape, strides and dtype "
+                                   f"{layout} instead of {self._layout}: the function must recompute exactly what "
+                                   "it computed in the forward pass")
+            self._value = value
+        return self._value
+
+
+class _Slot:
+    """What autograd keeps for one saved tensor in the scope: the tensor, or the recipe that replaced it."""
+
+    __slots__ = ("tensor", "version", "recipe")
+
+    def __init__(self, tensor: Tensor) -> None:
+        self.tensor: Tensor | None = tensor
+        self.version = tensor._version
+        self.recipe: _Recipe | None = None
+
+
+def _key(t: Tensor) -> tuple:
+    return (t.untyped_storage().data_ptr(), t.storage_offset(), tuple(t.shape), t.stride(), t.dtype, t.device)
+
+
+class CheapRecompute:
+    """A scope in which :meth:`cheap` outputs are recomputed in the backward pass instead of kept.
+
+    Args:
+        enabled: False makes the scope and :meth:`cheap` plain (no hooks, nothing recomputed).
+    """
+
+    def __init__(self, enabled: bool = True) -> None:
+        self.enabled = enabled
+        self._active = False
+        self._hooks: Any = None
+        self._collecting = 0
+        self._slots: list[_Slot] = []  # slots packed during the outermost running cheap() call
+        # key -> (weak reference to the tensor, its version when marked, recipe)
+        self._marked: dict[tuple, tuple[weakref.ref, int, _Recipe]] = {}
+
+    def __enter__(self) -> CheapRecompute:
+        self._active = self.enabled and torch.is_grad_enabled()
+        if self._active:
+            self._hooks = torch.autograd.graph.saved_tensors_hooks(self._pack, self._unpack)
+            self._hooks.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._active:
+            self._hooks.__exit__(*exc)
+            self._hooks = None
+        self._active = False
+        self._slots.clear()
+        self._marked.clear()
+
+    def cheap(self, fn: Callable[..., Tensor], *inputs: Any) -> Tensor:
+        """``fn(*inputs)``, whose output autograd will not keep in this scope (recomputed when needed)."""
+        if not self._active:
+            return fn(*inputs)
+        first = len(self._slots)
+        self._collecting += 1
+        try:
+            out = fn(*inputs)
+        finally:
+            self._collecting -= 1
+        slots = self._slots[first:]
+        del self._slots[first:]
+        self._mark(out, fn, inputs, slots)
+        return out
+
+    def recompute_as(self, out: Tensor, fn: Callable[..., Tensor], *inputs: Any) -> Tensor:
+        """Mark ``out`` (an existing tensor) so that its later savings in this scope keep ``fn(*inputs)`` instead,
+        a recomputation that must give the same values and strides (for a forward pass that differs from its
+        recomputation, e.g. one that also updates running statistics). Returns ``out``."""
+        if self._active:
+            self._mark(out, fn, inputs, [])
+        return out
+
+    def _mark(self, out: Tensor, fn: Callable[..., Tensor], inputs: tuple[Any, ...], slots: list[_Slot]) -> None:
+        if not out.requires_grad:
+            return
+        recipe = _Recipe(fn, inputs, out)
+        key = _key(out)
+        for slot in slots:
+            # Only saves of the final value (an in-place op's input saved before it changed is left alone).
+            if slot.tensor is not None and slot.version == out._version and _key(slot.tensor) == key:
+                slot.tensor, slot.recipe = None, recipe
+        self._marked[key] = (weakref.ref(out), out._version, recipe)
+
+    def _pack(self, t: Tensor) -> _Slot:
+        slot = _Slot(t)
+        entry = self._marked.get(_key(t))
+        # The marked tensor must still be alive (else its memory may now hold another tensor) and unchanged.
+        if entry is not None and entry[0]() is not None and entry[1] == t._version:
+            slot.tensor, slot.recipe = None, entry[2]
+        elif self._collecting:
+            self._slots.append(slot)
+        return slot
+
+    @staticmethod
+    def _unpack(slot: _Slot) -> Tensor:
+        if slot.tensor is not None:
+            return slot.tensor
+        assert slot.recipe is not None
+        return slot.recipe.value()
+
+
+def cheap(rc: CheapRecompute | None, fn: Callable[..., Tensor], *inputs: Any) -> Tensor:
+    """``rc.cheap(fn, *inputs)``, or the plain call without a scope."""
+    return fn(*inputs) if rc is None else rc.cheap(fn, *inputs)
