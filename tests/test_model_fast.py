@@ -417,3 +417,19 @@ def test_bench_compares_with_the_reference_without_warm_up(tmp_path: Path) -> No
     entry = json.loads(out.read_text())["infer_C4"]
     assert "error" not in entry, entry.get("error")
     assert entry["ratio"] > 0 and 0 <= entry["max_abs_diff"] < 1e-2
+
+
+def test_bench_case_names_select_precision_and_memory_mode(tmp_path: Path) -> None:
+    from romnistereo.apps.bench import _case_parts, load_ours, write_weights
+
+    assert _case_parts("infer_C32_bf16") == ("infer", 32, "bf16", "default")
+    assert _case_parts("train_step_C4") == ("train", 4, "fp32", "default")
+    assert _case_parts("train_step_C4_cheap") == ("train", 4, "fp32", "cheap")
+    assert _case_parts("train_step_C8_lowmem") == ("train", 8, "fp32", "lowmem")
+    weights = tmp_path / "w.pth"
+    write_weights(str(weights), 4, 16, None, 0)
+    models = {m: load_ours(str(weights), "fp32", m) for m in ("default", "cheap", "lowmem")}
+    flags = {m: (model.recompute_cheap, model.checkpoint_updates) for m, model in models.items()}
+    assert flags == {"default": (False, False), "cheap": (True, False), "lowmem": (False, True)}
+    with pytest.raises(ValueError, match="memory mode"):
+        load_ours(str(weights), "fp32", "tiny")

@@ -39,13 +39,14 @@ import tempfile
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 RESULT_TAG = "ROMNI_BENCH_RESULT "
 DEFAULT_CASES = (
-    "infer_C4,infer_C8,infer_C32,infer_C64,infer_C4_bf16,infer_C32_bf16,train_step_C4,train_step_C4_lowmem,"
+    "infer_C4,infer_C8,infer_C32,infer_C64,infer_C4_bf16,infer_C32_bf16,train_step_C4,train_step_C4_cheap,"
+    "train_step_C4_lowmem,"
     "sweep_grid,dataloader,synth_render"
 )
 SHARED_SUNNY = Path(__file__).resolve().parents[4] / "shared" / "omnimvs_samples" / "sunny_single"
@@ -148,7 +149,8 @@ def write_weights(path: str, base_channel: int, num_invdepth: int, weights: str 
     if weights:
         model = build_model_from_checkpoint(weights, num_invdepth=num_invdepth)
         if model.base_channel != base_channel:
-            raise SystemExit(f"--weights {weights} has base_channel {model.base_channel}, the case needs {base_channel}")
+            raise SystemExit(f"--weights {weights} has base_channel {model.base_channel}, "
+                             f"the case needs {base_channel}")
     else:
         torch.manual_seed(seed)
         model = RomniStereo(base_channel=base_channel, num_invdepth=num_invdepth)
@@ -164,10 +166,20 @@ def write_weights(path: str, base_channel: int, num_invdepth: int, weights: str 
     save_official_checkpoint(model, path)
 
 
-def load_ours(path: str, precision: str, lowmem: bool = False) -> Any:
+#: Training memory modes of a case name's suffix: none (the model's defaults), ``_cheap`` (``recompute_cheap``:
+#: recompute the cheap activations), ``_lowmem`` (``checkpoint_updates``: recompute all).
+MEMORY_MODES = ("default", "cheap", "lowmem")
+
+
+def load_ours(path: str, precision: str, memory: str = "default") -> Any:
     from romnistereo.model import build_model_from_checkpoint
 
-    return build_model_from_checkpoint(path, precision=precision, checkpoint_updates=lowmem)
+    if memory not in MEMORY_MODES:
+        raise ValueError(f"memory mode must be one of {MEMORY_MODES}, got {memory!r}")
+    overrides: dict[str, Any] = {"checkpoint_updates": memory == "lowmem"}
+    if memory == "cheap":
+        overrides["recompute_cheap"] = True
+    return build_model_from_checkpoint(path, precision=precision, **overrides)
 
 
 def load_official(network: Any, path: str) -> Any:
@@ -378,13 +390,15 @@ def _maxrss_mb() -> float:
     return peak / 2**20 if sys.platform == "darwin" else peak / 1024
 
 
-def _case_parts(case: str) -> tuple[str, int, str, bool]:
-    """'infer_C32_bf16' -> ('infer', 32, 'bf16', False); 'train_step_C4_lowmem' -> ('train', 4, 'fp32', True)."""
+def _case_parts(case: str) -> tuple[str, int, str, str]:
+    """'infer_C32_bf16' -> ('infer', 32, 'bf16', 'default'); 'train_step_C4_lowmem' -> ('train', 4, 'fp32',
+    'lowmem'); 'train_step_C4_cheap' -> (..., 'cheap'): kind, C, precision, memory mode (:data:`MEMORY_MODES`)."""
     parts = case.split("_")
     kind = "train" if case.startswith("train_step") else "infer"
     c = next(int(p[1:]) for p in parts if p.startswith("C") and p[1:].isdigit())
     precision = "bf16" if "bf16" in parts else "fp32"
-    return kind, c, precision, "lowmem" in parts
+    memory = next((m for m in MEMORY_MODES[1:] if m in parts), "default")
+    return kind, c, precision, memory
 
 
 class _Runner:
@@ -395,7 +409,7 @@ class _Runner:
 
         self.spec = spec
         self.size = SIZES[spec["size"]]
-        self.kind, self.c, self.precision, self.lowmem = _case_parts(spec["case"])
+        self.kind, self.c, self.precision, self.memory = _case_parts(spec["case"])
         self.device = torch.device(spec.get("device", "cpu"))
         self.grids = size_grids(self.size, spec["cache_dir"], spec.get("rig_config")).to(self.device)
         self.imgs = size_images(self.size).to(self.device)
@@ -406,7 +420,7 @@ class _Runner:
         self.valid = torch.ones_like(self.gt, dtype=torch.bool)
 
     def ours(self) -> Any:
-        net = load_ours(self.spec["weights_path"], self.precision, self.lowmem).to(self.device)
+        net = load_ours(self.spec["weights_path"], self.precision, self.memory).to(self.device)
         return net.train() if self.kind == "train" else net.eval()
 
     def official(self) -> Any:
@@ -744,7 +758,8 @@ def machine_info() -> dict[str, Any]:
 
     from romnistereo.training.module import cpu_model_name
 
-    info = {"cpu": cpu_model_name(), "cores": os.cpu_count(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
+    info = {"cpu": cpu_model_name(), "cores": os.cpu_count(), "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(),
             "python": platform.python_version(), "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available()
             else None, "mkldnn_bf16": _native_bf16(), "capability": _cpu_capability()}
     try:
@@ -785,7 +800,7 @@ def run_case(case: str, args: argparse.Namespace, env: dict[str, str], workdir: 
             spec["repeats"] = max(1, min(args.repeats, 3))
         entry.update(_spawn(spec, env, args.timeout))
     else:
-        _, c, precision, _ = _case_parts(case)
+        kind, c, precision, memory = _case_parts(case)
         weights = os.path.join(workdir, f"weights_C{c}.pth")
         if not os.path.exists(weights):
             write_weights(weights, c, SIZES[args.size].num_invdepth, (args.weights or {}).get(c), args.seed)
@@ -806,6 +821,8 @@ def run_case(case: str, args: argparse.Namespace, env: dict[str, str], workdir: 
             if "ours_peak_mb" in entry and "ref_peak_mb" in entry:
                 entry["mem_ratio"] = entry["ours_peak_mb"] / entry["ref_peak_mb"]
         entry["precision"] = precision
+        if kind == "train":
+            entry["memory_mode"] = memory
         entry["weights"] = (args.weights or {}).get(c) or f"random init (seed {args.seed})"
     if "ours_s" in entry and "ref_s" in entry:
         entry["ratio"] = entry["ref_s"] / entry["ours_s"]
@@ -866,7 +883,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference-repo", help="a checkout of HalleyJiang/RomniStereo to compare with (imported at run "
                    "time; needs pip install -e '.[bench]')")
     p.add_argument("--cases", default=DEFAULT_CASES, help=f"comma-separated (default: {DEFAULT_CASES}); any "
-                   "infer_C<c>[_bf16] and train_step_C<c>[_lowmem] works")
+                   "infer_C<c>[_bf16] and train_step_C<c>[_cheap|_lowmem] works")
     p.add_argument("--json", help="write the entries (one per case) to this file")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per implementation after warm-up (median)")
     p.add_argument("--warmup", type=int, default=1, help="untimed runs first")
