@@ -13,6 +13,8 @@ not as E[x^2] - mean^2.
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from torch import Tensor, nn
 
@@ -47,8 +49,8 @@ def _normalise(x: Tensor, scale: Tensor, shift: Tensor, k: int, relu: bool) -> T
 
 
 class _TiledBatchNorm(torch.autograd.Function):
-    """BatchNorm (then, with ``relu``, a ReLU) of a channels-last x; keeps x and the statistics, not the output (the
-    ReLU's mask is recomputed from them)."""
+    """BatchNorm (then, with ``relu``, a ReLU) of a channels-last x; keeps x, the statistics and, with ``relu``,
+    the output (the ReLU's backward reads it)."""
 
     @staticmethod
     def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor, eps: float,  # noqa: ANN001
@@ -69,18 +71,18 @@ class _TiledBatchNorm(torch.autograd.Function):
         scale = weight * invstd
         shift = bias - mean * scale
         out = _normalise(x, scale, shift, k, relu)
-        ctx.save_for_backward(x, weight, mean, invstd, scale, shift)
-        ctx.k, ctx.relu = k, relu
+        ctx.save_for_backward(x, weight, mean, invstd, out if relu else None)
+        ctx.k = k
         ctx.mark_non_differentiable(mean, var, scale, shift)
         return out, mean, var, scale, shift
 
     @staticmethod
     def backward(ctx, grad: Tensor, *_stat_grads: Tensor):  # noqa: ANN001, ANN205
-        x, weight, mean, invstd, scale, shift = ctx.saved_tensors
+        x, weight, mean, invstd, out = ctx.saved_tensors
         n, c, h, w = x.shape
         pixels, k = n * h * w, ctx.k
-        if ctx.relu:
-            grad = torch.ops.aten.threshold_backward(grad, _normalise(x, scale, shift, k, True), 0)
+        if out is not None:
+            grad = torch.ops.aten.threshold_backward(grad, out, 0)
         flat = x.permute(0, 2, 3, 1).reshape(-1, k * c)
         g = grad.contiguous(memory_format=torch.channels_last).permute(0, 2, 3, 1).reshape(-1, k * c)
         sum_g = g.sum(0).view(k, c).sum(0)
@@ -97,15 +99,17 @@ class _TiledBatchNorm(torch.autograd.Function):
 def batch_norm(x: Tensor, bn: nn.BatchNorm2d, relu: bool = False, rc: CheapRecompute | None = None) -> Tensor:
     """``bn(x)`` (then, with ``relu``, a ReLU) in training mode for a channels-last ``x`` [N, C, H, W] (see
     :func:`supports`): the normalised output (channels-last), and ``bn``'s running statistics updated as
-    ``nn.BatchNorm2d`` does. With ``rc``, later savings of the output in its scope recompute it from ``x``."""
+    ``nn.BatchNorm2d`` does. With an active ``rc``, every saving of the output in its scope (by the ReLU's
+    backward and by later layers) is a recomputation from ``x`` and the batch statistics instead."""
     if bn.num_batches_tracked is not None:
         bn.num_batches_tracked.add_(1)
     factor = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
-    out, mean, var, scale, shift = _TiledBatchNorm.apply(x, bn.weight, bn.bias, bn.eps, relu)
+    with rc.collect() if rc is not None and rc.active else contextlib.nullcontext([]) as saved:
+        out, mean, var, scale, shift = _TiledBatchNorm.apply(x, bn.weight, bn.bias, bn.eps, relu)
     pixels = x.numel() // x.shape[1]
     with torch.no_grad():
         bn.running_mean.mul_(1 - factor).add_(mean, alpha=factor)
         bn.running_var.mul_(1 - factor).add_(var * (pixels / max(pixels - 1, 1)), alpha=factor)
     if rc is not None:
-        rc.recompute_as(out, _normalise, x, scale, shift, _tile_pixels(pixels), relu)
+        rc.recompute_as(out, _normalise, x, scale, shift, _tile_pixels(pixels), relu, saved=saved)
     return out

@@ -22,8 +22,9 @@ not modified in place afterwards: the recipe replaces autograd's own check that 
 
 from __future__ import annotations
 
+import contextlib
 import weakref
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import torch
@@ -106,27 +107,40 @@ class CheapRecompute:
         self._slots.clear()
         self._marked.clear()
 
+    @property
+    def active(self) -> bool:
+        """Whether the scope recomputes (enabled, entered in grad mode)."""
+        return self._active
+
     def cheap(self, fn: Callable[..., Tensor], *inputs: Any) -> Tensor:
         """``fn(*inputs)``, whose output autograd will not keep in this scope (recomputed when needed)."""
         if not self._active:
             return fn(*inputs)
+        with self.collect() as saved:
+            out = fn(*inputs)
+        return self.recompute_as(out, fn, *inputs, saved=saved)
+
+    @contextlib.contextmanager
+    def collect(self) -> Iterator[list[_Slot]]:
+        """Record what autograd saves inside the block (pass the list as ``saved`` to :meth:`recompute_as`)."""
         first = len(self._slots)
         self._collecting += 1
+        saved: list[_Slot] = []
         try:
-            out = fn(*inputs)
+            yield saved
         finally:
             self._collecting -= 1
-        slots = self._slots[first:]
-        del self._slots[first:]
-        self._mark(out, fn, inputs, slots)
-        return out
+            saved.extend(self._slots[first:])
+            del self._slots[first:]
 
-    def recompute_as(self, out: Tensor, fn: Callable[..., Tensor], *inputs: Any) -> Tensor:
-        """Mark ``out`` (an existing tensor) so that its later savings in this scope keep ``fn(*inputs)`` instead,
-        a recomputation that must give the same values and strides (for a forward pass that differs from its
-        recomputation, e.g. one that also updates running statistics). Returns ``out``."""
+    def recompute_as(self, out: Tensor, fn: Callable[..., Tensor], *inputs: Any,
+                     saved: list[_Slot] | None = None) -> Tensor:
+        """Mark ``out`` so that its savings in this scope keep ``fn(*inputs)`` instead: the later ones, and those
+        recorded in ``saved`` (by :meth:`collect` around the ops that made ``out``). The recomputation must give
+        the same values and strides; it may differ from the forward computation (e.g. one that also updated
+        running statistics, or whose inputs were only known after it ran). Returns ``out``."""
         if self._active:
-            self._mark(out, fn, inputs, [])
+            self._mark(out, fn, inputs, saved or [])
         return out
 
     def _mark(self, out: Tensor, fn: Callable[..., Tensor], inputs: tuple[Any, ...], slots: list[_Slot]) -> None:
