@@ -426,10 +426,12 @@ def test_bench_case_names_select_precision_and_memory_mode(tmp_path: Path) -> No
     assert _case_parts("train_step_C4") == ("train", 4, "fp32", "default")
     assert _case_parts("train_step_C4_cheap") == ("train", 4, "fp32", "cheap")
     assert _case_parts("train_step_C8_lowmem") == ("train", 8, "fp32", "lowmem")
+    assert _case_parts("train_step_C4_keepall") == ("train", 4, "fp32", "keepall")
     weights = tmp_path / "w.pth"
     write_weights(str(weights), 4, 16, None, 0)
-    models = {m: load_ours(str(weights), "fp32", m) for m in ("default", "cheap", "lowmem")}
+    models = {m: load_ours(str(weights), "fp32", m) for m in ("default", "cheap", "keepall", "lowmem")}
     flags = {m: (model.recompute_cheap, model.checkpoint_updates) for m, model in models.items()}
-    assert flags == {"default": (False, False), "cheap": (True, False), "lowmem": (False, True)}
+    assert flags == {"default": (True, False), "cheap": (True, False), "keepall": (False, False),
+                     "lowmem": (True, True)}
     with pytest.raises(ValueError, match="memory mode"):
         load_ours(str(weights), "fp32", "tiny")

@@ -45,7 +45,7 @@ from typing import Any
 
 RESULT_TAG = "ROMNI_BENCH_RESULT "
 DEFAULT_CASES = (
-    "infer_C4,infer_C8,infer_C32,infer_C64,infer_C4_bf16,infer_C32_bf16,train_step_C4,train_step_C4_cheap,"
+    "infer_C4,infer_C8,infer_C32,infer_C64,infer_C4_bf16,infer_C32_bf16,train_step_C4,train_step_C4_keepall,"
     "train_step_C4_lowmem,"
     "sweep_grid,dataloader,synth_render"
 )
@@ -167,8 +167,9 @@ def write_weights(path: str, base_channel: int, num_invdepth: int, weights: str 
 
 
 #: Training memory modes of a case name's suffix: none (the model's defaults), ``_cheap`` (``recompute_cheap``:
-#: recompute the cheap activations), ``_lowmem`` (``checkpoint_updates``: recompute all).
-MEMORY_MODES = ("default", "cheap", "lowmem")
+#: recompute the cheap activations, the default), ``_keepall`` (keep every activation), ``_lowmem``
+#: (``checkpoint_updates``: recompute all).
+MEMORY_MODES = ("default", "cheap", "keepall", "lowmem")
 
 
 def load_ours(path: str, precision: str, memory: str = "default") -> Any:
@@ -177,8 +178,8 @@ def load_ours(path: str, precision: str, memory: str = "default") -> Any:
     if memory not in MEMORY_MODES:
         raise ValueError(f"memory mode must be one of {MEMORY_MODES}, got {memory!r}")
     overrides: dict[str, Any] = {"checkpoint_updates": memory == "lowmem"}
-    if memory == "cheap":
-        overrides["recompute_cheap"] = True
+    if memory in ("cheap", "keepall"):
+        overrides["recompute_cheap"] = memory == "cheap"
     return build_model_from_checkpoint(path, precision=precision, **overrides)
 
 
@@ -392,7 +393,7 @@ def _maxrss_mb() -> float:
 
 def _case_parts(case: str) -> tuple[str, int, str, str]:
     """'infer_C32_bf16' -> ('infer', 32, 'bf16', 'default'); 'train_step_C4_lowmem' -> ('train', 4, 'fp32',
-    'lowmem'); 'train_step_C4_cheap' -> (..., 'cheap'): kind, C, precision, memory mode (:data:`MEMORY_MODES`)."""
+    'lowmem'); 'train_step_C4_keepall' -> (..., 'keepall'): kind, C, precision, memory mode (:data:`MEMORY_MODES`)."""
     parts = case.split("_")
     kind = "train" if case.startswith("train_step") else "infer"
     c = next(int(p[1:]) for p in parts if p.startswith("C") and p[1:].isdigit())
@@ -883,7 +884,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference-repo", help="a checkout of HalleyJiang/RomniStereo to compare with (imported at run "
                    "time; needs pip install -e '.[bench]')")
     p.add_argument("--cases", default=DEFAULT_CASES, help=f"comma-separated (default: {DEFAULT_CASES}); any "
-                   "infer_C<c>[_bf16] and train_step_C<c>[_cheap|_lowmem] works")
+                   "infer_C<c>[_bf16] and train_step_C<c>[_cheap|_keepall|_lowmem] works")
     p.add_argument("--json", help="write the entries (one per case) to this file")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per implementation after warm-up (median)")
     p.add_argument("--warmup", type=int, default=1, help="untimed runs first")
