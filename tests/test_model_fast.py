@@ -431,7 +431,7 @@ def test_bench_case_names_select_precision_and_memory_mode(tmp_path: Path) -> No
     write_weights(str(weights), 4, 16, None, 0)
     models = {m: load_ours(str(weights), "fp32", m) for m in ("default", "cheap", "keepall", "lowmem")}
     flags = {m: (model.recompute_cheap, model.checkpoint_updates) for m, model in models.items()}
-    assert flags == {"default": (True, False), "cheap": (True, False), "keepall": (False, False),
-                     "lowmem": (True, True)}
+    assert flags == {"default": (False, False), "cheap": (True, False), "keepall": (False, False),
+                     "lowmem": (False, True)}
     with pytest.raises(ValueError, match="memory mode"):
         load_ours(str(weights), "fp32", "tiny")

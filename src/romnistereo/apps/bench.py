@@ -167,7 +167,7 @@ def write_weights(path: str, base_channel: int, num_invdepth: int, weights: str 
 
 
 #: Training memory modes of a case name's suffix: none (the model's defaults), ``_cheap`` (``recompute_cheap``:
-#: recompute the cheap activations, the default), ``_keepall`` (keep every activation), ``_lowmem``
+#: recompute the cheap activations), ``_keepall`` (keep every activation, the default), ``_lowmem``
 #: (``checkpoint_updates``: recompute all).
 MEMORY_MODES = ("default", "cheap", "keepall", "lowmem")
 

@@ -95,8 +95,8 @@ class RomniStereo(nn.Module):
             concatenation, the hidden layers of its residual and mask heads and of its motion encoder's first
             convs (8 -> 128 3x3, 36 -> 64 1x1, 1 -> 64 7x7), and the extractor's inner BatchNorm + ReLU outputs.
             The gradients are bit for bit the same; at paper size, C = 4, peak memory 0.80x -> 0.61-0.65x the
-            official code's, for no time difference measurable on the 2-core test machine (in-process A/B within
-            +-4 %, BENCHMARKS.md). Ignored under ``checkpoint_updates``, which recomputes everything.
+            official code's for ~3-5 % more time per step (BENCHMARKS.md). Ignored under ``checkpoint_updates``,
+            which recomputes everything.
 
     Implementation notes (see BENCHMARKS.md for the measurements): for volume generators with a channels-last
     form (all three built-in ones) the sweep is a precomputed bilinear gather (:class:`SweepTable`, cached per
@@ -124,7 +124,7 @@ class RomniStereo(nn.Module):
         seam_padding: SeamPadding = "zeros",
         precision: Precision = "fp32",
         checkpoint_updates: bool = False,
-        recompute_cheap: bool = True,
+        recompute_cheap: bool = False,
     ) -> None:
         super().__init__()
         if seam_padding not in ("zeros", "circular"):
