@@ -100,6 +100,11 @@ def test_model_level_flags_reach_the_parts(hydra_conf: None) -> None:
     _, model = build(["model.zero_beyond_last_plane=false", "model.seam_padding=circular"])
     assert model.context.zero_beyond_last_plane is False
     assert model.update_block.gru.convz.seam_padding == "circular"
+    # Training memory modes: off by default, each one a config key.
+    _, default = build([])
+    assert (default.recompute_cheap, default.checkpoint_updates) == (False, False)
+    _, cheap = build(["model.recompute_cheap=true", "model.checkpoint_updates=true"])
+    assert (cheap.recompute_cheap, cheap.checkpoint_updates) == (True, True)
 
 
 def test_unknown_choice_lists_options(hydra_conf: None) -> None:
