@@ -49,9 +49,10 @@ class ConvBNReLU(nn.Module):
         conv, bn = self.conv, self.bn
         if bn is not None and bn.training:
             x = self._conv(x, conv.weight, conv.bias)
-            if clbatchnorm.supports(x, bn) and residual is None and self.use_relu:
+            tiled = clbatchnorm.supports(x, bn)
+            if tiled and residual is None and self.use_relu:
                 return clbatchnorm.batch_norm(x, bn, relu=True, rc=rc)
-            x = clbatchnorm.batch_norm(x, bn) if clbatchnorm.supports(x, bn) else bn(x)
+            x = clbatchnorm.batch_norm(x, bn) if tiled else bn(x)
             if residual is not None:
                 x = x + residual
             return F.relu(x) if self.use_relu else x

@@ -88,7 +88,7 @@ class CheapRecompute:
         self._active = False
         self._hooks: Any = None
         self._collecting = 0
-        self._slots: list[_Slot] = []  # slots packed during the outermost running cheap() call
+        self._slots: list[_Slot] = []  # slots packed while a collect() block runs (cheap() opens one)
         # key -> (weak reference to the tensor, its version when marked, recipe)
         self._marked: dict[tuple, tuple[weakref.ref, int, _Recipe]] = {}
 

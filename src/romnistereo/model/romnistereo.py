@@ -212,17 +212,20 @@ class RomniStereo(nn.Module):
         factor = 2**self.num_downsample
         amp = self._autocast_factory(device)
 
-        if self.checkpoint_updates and torch.is_grad_enabled() and self.training:
+        # checkpoint_updates recomputes everything (its own saved-tensor hooks); otherwise recompute_cheap may apply.
+        checkpointing = self.checkpoint_updates and torch.is_grad_enabled() and self.training
+        recompute_cheap = self.recompute_cheap and not checkpointing
+        if checkpointing:
             feats = torch.utils.checkpoint.checkpoint(self._encode_recomputable(amp), imgs.flatten(0, 1),
                                                       use_reentrant=False)
         else:
             with amp():
-                feats = self.encoder(imgs.flatten(0, 1), recompute_cheap=self.recompute_cheap and self.training)
+                feats = self.encoder(imgs.flatten(0, 1), recompute_cheap=recompute_cheap)
         feats = feats.float()
         fused = self.volume_gen.supports_fused and min(feats.shape[-2:]) >= 2
         if fused:
             fisheye = feats.view(b, NUM_CAMERAS, *feats.shape[1:])
-            if self.checkpoint_updates and self.training and self._volumes_need_grad(feats):
+            if checkpointing and self._volumes_need_grad(feats):
                 reference, corr = torch.utils.checkpoint.checkpoint(self._volumes_fast, fisheye, grids, amp,
                                                                     use_reentrant=False)
             else:
@@ -262,11 +265,11 @@ class RomniStereo(nn.Module):
                 else:
                     inp = self.context.lookup(context_volume, index)
             skip_mask = test_mode and itr < iters - 1
-            if self.checkpoint_updates and torch.is_grad_enabled() and self.training:
+            if checkpointing:
                 net, delta, up_mask = torch.utils.checkpoint.checkpoint(
-                    self._update, amp, net, inp, corr, index, skip_mask, use_reentrant=False)
+                    self._update, amp, net, inp, corr, index, skip_mask, False, use_reentrant=False)
             else:
-                net, delta, up_mask = self._update(amp, net, inp, corr, index, skip_mask)
+                net, delta, up_mask = self._update(amp, net, inp, corr, index, skip_mask, recompute_cheap)
             net = net.float()
             index = index + delta.float()
             if up_mask is not None:
@@ -279,11 +282,9 @@ class RomniStereo(nn.Module):
         return predictions
 
     def _update(self, amp: Callable[[], contextlib.AbstractContextManager], net: Tensor, inp: Tensor, corr: Tensor,
-                index: Tensor, no_upsample: bool) -> tuple[Tensor, Tensor, Tensor | None]:
+                index: Tensor, no_upsample: bool, recompute_cheap: bool) -> tuple[Tensor, Tensor, Tensor | None]:
         with amp():
-            # (Under checkpoint_updates everything is recomputed already; its own saved-tensor hooks must rule.)
-            cheap = self.recompute_cheap and not (self.checkpoint_updates and self.training)
-            return self.update_block(net, inp, corr, index, no_upsample=no_upsample, recompute_cheap=cheap)
+            return self.update_block(net, inp, corr, index, no_upsample=no_upsample, recompute_cheap=recompute_cheap)
 
     # -- precision -------------------------------------------------------------------------------------------
 
