@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
-from hydra.errors import MissingConfigException
+from hydra.errors import InstantiationException, MissingConfigException
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
@@ -105,6 +105,8 @@ def test_model_level_flags_reach_the_parts(hydra_conf: None) -> None:
     assert (default.recompute_cheap, default.checkpoint_updates) == (False, False)
     _, cheap = build(["model.recompute_cheap=true", "model.checkpoint_updates=true"])
     assert (cheap.recompute_cheap, cheap.checkpoint_updates) == (True, True)
+    with pytest.raises(InstantiationException, match=r"model\.recompute_cheap.*'maybe'"):
+        build(["model.recompute_cheap=maybe"])
 
 
 def test_unknown_choice_lists_options(hydra_conf: None) -> None:

@@ -131,6 +131,9 @@ class RomniStereo(nn.Module):
             raise ValueError(f"seam_padding must be 'zeros' or 'circular', got {seam_padding!r}")
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        for name, flag in (("checkpoint_updates", checkpoint_updates), ("recompute_cheap", recompute_cheap)):
+            if not isinstance(flag, bool):
+                raise TypeError(f"{name} must be true or false (config key model.{name}), got {flag!r}")
         self.precision = precision
         self.checkpoint_updates = checkpoint_updates
         self.recompute_cheap = recompute_cheap
