@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import tifffile
 import torch
 import yaml
 from hypothesis import HealthCheck, given, settings
@@ -134,3 +135,17 @@ def test_fuzz_gt_reader(tmp_path: Path, junk: bytes, pos: int, how: str) -> None
         assert str(path) in str(err)
     else:
         assert inv.ndim == 2 and inv.dtype == np.float32
+
+
+def test_gt_reader_rejects_a_header_that_declares_a_huge_page(tmp_path: Path) -> None:
+    """A corrupt TIFF header declaring a page of many gigabytes is a DataFileError naming the file, not an
+    allocation (this file's header, from the fuzz test above, declares 3758096392 x 16 x 3: 180 GB)."""
+    path = tmp_path / "gt.tiff"
+    write_invdepth(path, np.zeros((16, 32), np.float32))
+    with tifffile.TiffFile(path) as tif:
+        offset = tif.pages[0].tags["ImageLength"].valueoffset
+    raw = bytearray(path.read_bytes())
+    raw[offset : offset + 4] = (3_758_096_392).to_bytes(4, "little")
+    path.write_bytes(bytes(raw))
+    with pytest.raises(DataFileError, match=r"gt\.tiff: a page declares shape \(3758096392, .*corrupt header"):
+        read_invdepth(path)

@@ -77,6 +77,17 @@ def write_image(path: str | Path, image: np.ndarray) -> None:
         raise
 
 
+#: A TIFF page may decode to at most this many times its file's size (or to MAX_TIFF_PAGE_FLOOR bytes, whichever is
+#: more): a corrupt header can declare a page of many gigabytes, which must be an error, not an allocation.
+MAX_TIFF_DECODE_RATIO = 256
+MAX_TIFF_PAGE_FLOOR = 256 * 2**20
+
+
+def _page_bytes(page: tifffile.TiffPage) -> int:
+    """The bytes a page declares it decodes to (from its tags, without reading its data)."""
+    return int(np.prod(page.shape, dtype=np.float64)) * (np.dtype(page.dtype).itemsize if page.dtype else 1)
+
+
 def read_invdepth(path: str | Path) -> np.ndarray:
     """Read a ground-truth inverse-depth map (1/m) as [H, W] float32.
 
@@ -85,11 +96,18 @@ def read_invdepth(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DataFileError(f"{path}: ground-truth file not found; is this frame in the dataset's GT folder?")
+    limit = max(MAX_TIFF_DECODE_RATIO * path.stat().st_size, MAX_TIFF_PAGE_FLOOR)
     try:
         with tifffile.TiffFile(path) as tif:
-            pages = [p.asarray() for p in tif.pages]
+            declared = [(_page_bytes(p), p.shape) for p in tif.pages]
+            if all(size <= limit for size, _ in declared):
+                pages = [p.asarray() for p in tif.pages]
     except Exception as err:  # tifffile raises many types for corrupt files
         raise DataFileError(f"{path}: not a readable TIFF ({type(err).__name__}: {err}); regenerate or re-extract it") from err
+    for size, shape in declared:
+        if size > limit:
+            raise DataFileError(f"{path}: a page declares shape {tuple(shape)} ({size / 2**20:.0f} MB decoded) in a "
+                                f"file of {path.stat().st_size} bytes: a corrupt header; regenerate or re-extract it")
     floats = [p for p in pages if np.issubdtype(p.dtype, np.floating)]
     if not floats:
         raise DataFileError(f"{path}: no floating-point page (found {[str(p.dtype) for p in pages]}); not an inverse-depth map")
