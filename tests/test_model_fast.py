@@ -105,6 +105,39 @@ def test_fused_volumes_in_many_chunks(generator: str, monkeypatch: pytest.Monkey
     torch.testing.assert_close(corr_f, corr_c, rtol=1e-5, atol=1e-5)
 
 
+def test_sweep_table_pieces_and_its_size() -> None:
+    """Any piece of points, with its entry range from ``chunk_bounds``, samples what the whole gather does at those
+    points; the table stores no per-point weights (they are recomputed from the grids), ~3 bytes per point and
+    camera; a wrong entry range is refused."""
+    grids = grids_with_edge_cases(h=5, w=12, n=7)
+    table = SweepTable(grids, (9, 11))
+    feats = torch.randn(9, 11, 6)
+    whole = [table.gather(table.feature_table(feats[..., :3].permute(2, 0, 1), cam), cam) for cam in range(4)]
+    for bound in table.chunk_bounds(97):  # 420 points: 4 chunks of 97 and a ragged one
+        s, e = bound[:2]
+        for cam in range(4):
+            piece = table.gather(table.feature_table(feats[..., :3].permute(2, 0, 1), cam), cam, s, e,
+                                 table.chunk_entries(bound, cam))
+            assert torch.equal(piece, whole[cam][s:e])
+    # An int32 corner per listed point and a bool per point, and the private rows' coordinates; nothing else.
+    listed = sum(int(t.sum()) for t in table.listed)
+    private = sum(t.numel() * 4 for t in table.private_coords)
+    assert table.nbytes == 4 * listed + 4 * table.points + private
+    with pytest.raises(ValueError, match="entries 0:4 are not those of points 0:50"):
+        table.gather(whole[0], 0, 0, 50, (0, 4))
+
+
+@pytest.mark.parametrize(("width", "padded"), [(1, 8), (4, 8), (8, 8), (9, 16), (12, 16), (16, 16), (24, 24)])
+def test_gather_tables_are_padded_to_the_fast_widths(width: int, padded: int) -> None:
+    """Narrow tables get zero columns up to 8 or 16 (the gather kernel's fast widths); 8 and 16 stay as they are."""
+    from romnistereo.model.romnistereo import _pad_width
+
+    table = torch.randn(5, width)
+    out = _pad_width(table)
+    assert out.shape == (5, padded)
+    assert torch.equal(out[:, :width], table) and not out[:, width:].any()
+
+
 def _graph_has(t: torch.Tensor, node: str) -> bool:
     """Whether a node named ``node`` is in ``t``'s autograd graph."""
     todo, seen = [t.grad_fn], set()

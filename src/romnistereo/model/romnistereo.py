@@ -233,6 +233,7 @@ class RomniStereo(nn.Module):
                                                                     use_reentrant=False)
             else:
                 reference, corr = self._volumes_fast(fisheye, grids, amp)
+            del fisheye  # a view of feats: it would keep the features alive through the iterations
             # [B, C, h, w, n] view of the channels-last reference volume; it is the context volume too.
             context_volume = reference.permute(0, 4, 1, 2, 3)
             corr_fn = CorrPyramid.from_correlation(corr, num_levels=self.corr_levels, radius=self.corr_radius)
@@ -405,23 +406,26 @@ class RomniStereo(nn.Module):
             for bound in bounds:
                 s, e = bound[0], bound[1]
                 q0, q1 = s // n, e // n
-                gathered = [sweep.gather_many(ts, cam, s, e, sweep.chunk_entries(bound, cam))
+                gathered = [[g.view(q1 - q0, n, -1) for g in sweep.gather_many(ts, cam, s, e,
+                                                                                sweep.chunk_entries(bound, cam))]
                             for cam, ts in enumerate(tables)]
-                gathered = [[g.view(q1 - q0, n, -1) for g in gs] for gs in gathered]
                 with amp():
                     ref, tgt = gen.combine(gathered, columns[q0:q1], w, reference_out=reference[bi, q0:q1])
                 # <ref, tgt> over channels as a matrix-vector product (3x faster than a reduction for small C).
                 prod = torch.mul(ref.float(), tgt.float()).view(-1, c)
                 torch.mv(prod, ones, out=corr[bi, q0:q1].view(-1))
+                # Free this chunk's temporaries before the next chunk's are made (else both are held at once).
+                del gathered, ref, tgt, prod
         corr.div_(norm)
         return reference.view(b, h, w, n, c), corr.view(b, h, w, n)
 
 
 def _pad_width(table: Tensor) -> Tensor:
     """Zero columns up to a width the gather kernel (fbgemm) runs fast: 8 or 16 for narrower tables (a 4- or
-    12-wide table gathers ~2.5x slower than an 8- or 16-wide one on AVX2, see BENCHMARKS.md)."""
+    12-wide table gathers ~2.5x slower than an 8- or 16-wide one on AVX2 Zen 1, see BENCHMARKS.md). An 8-wide table
+    (C = 4 with the adaptive generators) stays 8 wide."""
     width = table.shape[-1]
-    target = 8 if width < 8 else 16 if width < 16 else width
+    target = 8 if width <= 8 else 16 if width <= 16 else width
     if target == width or table.device.type != "cpu":
         return table
     return torch.nn.functional.pad(table, (0, target - width))

@@ -76,10 +76,13 @@ OUTSIDE = -2.0
 class SweepTable:
     """The bilinear sampling of one calibration's sweep grids, precomputed (see the notes above).
 
-    Per camera: for every sphere point (in the grids' (h, w, n) order) the start of its bag of corner entries
-    whether it has a bag of 4 corner entries or none (``listed``, bool; bag starts are a cumulative sum of it), and
-    for every listed point (inside or private-row points) the table row of its top-left corner (``base``, int32)
-    and its fractional offsets (``fx``, ``fy``, float32): about 8 bytes per point and camera.
+    Per camera: for every sphere point (in the grids' (h, w, n) order) whether it has a bag of 4 corner entries or
+    none (``listed``, bool; bag starts are a cumulative sum of it), and for every listed point (inside or
+    private-row points) the table row of its top-left corner (``base``, int32): about 3 bytes per point and camera.
+    The bilinear weights are recomputed from the grids for each piece that is sampled (exactly as the build
+    computes them): storing them took 42 of the table's 73 MB at paper size, which added to the inference's peak
+    memory, for ~1 % of its time. The table therefore keeps a reference to ``grids``; their owner must not change
+    them in place (:meth:`RomniStereo.sweep_table` builds a new table when their version changes).
 
     Table rows of camera ``cam``: ``(Hf+2) * (Wf+2)`` bordered pixels (row ``(y+1)*(Wf+2) + x+1`` for pixel
     (x, y)), then ``num_private[cam]`` private rows, then ``Wf+3`` zero rows (so a private row's unused
@@ -103,28 +106,27 @@ class SweepTable:
         self.points = self.h * self.w * self.n
         self.device = grids.device
         self.base: list[Tensor] = []
-        self.fx: list[Tensor] = []
-        self.fy: list[Tensor] = []
         self.listed: list[Tensor] = []
+        # [points, 2] per camera: the grid values the weights are computed from (views of ``grids`` when possible).
+        self.grid: list[Tensor] = []
         self.entries: list[int] = []
         self.private_coords: list[Tensor] = []
         corner_offsets = torch.tensor([0, 1, self.padded_width, self.padded_width + 1], dtype=torch.int32)
         self.corner_offsets = corner_offsets.to(self.device)
         for cam in range(NUM_CAMERAS):
-            self._build_camera(grids[cam].detach().reshape(-1, 2).to(torch.float32), hf, wf)
+            self.grid.append(grids[cam].detach().reshape(-1, 2).to(torch.float32))
+            self._build_camera(self.grid[-1], hf, wf)
         self._transposed: list[Tensor | None] = [None] * NUM_CAMERAS
         self._coords: Tensor | None = None
         self._bounds: dict[int, list[list[int]]] = {}
 
     def _build_camera(self, grid: Tensor, hf: int, wf: int) -> None:
         # In pieces, so the float temporaries stay small (they would otherwise dominate the peak memory).
-        bases, fxs, fys, counts, privates = [], [], [], [], []
+        bases, counts, privates = [], [], []
         num_private = 0
         for start in range(0, grid.shape[0], _BUILD_CHUNK):
             g = grid[start : start + _BUILD_CHUNK]
-            # Exactly grid_sample's (align_corners=True) unnormalisation, in float32.
-            x = (g[:, 0] + 1) * ((wf - 1) / 2)
-            y = (g[:, 1] + 1) * ((hf - 1) / 2)
+            x, y = self._unnormalise(g)
             x0, y0 = x.floor(), y.floor()
             inside = (x0 >= -1) & (x0 <= wf - 1) & (y0 >= -1) & (y0 <= hf - 1)
             private = ~inside & ~((g[:, 0] == OUTSIDE) & (g[:, 1] == OUTSIDE))
@@ -136,17 +138,18 @@ class SweepTable:
                 base[private] = torch.arange(k, device=g.device, dtype=base.dtype) + (self.image_rows + num_private)
                 privates.append(g[private].clone())
                 num_private += k
-            zero = torch.zeros((), dtype=x.dtype, device=x.device)
             bases.append(base[keep].to(torch.int32))
-            fxs.append(torch.where(inside, x - x0, zero)[keep])
-            fys.append(torch.where(inside, y - y0, zero)[keep])
             counts.append(listed)
         self.base.append(torch.cat(bases))
-        self.fx.append(torch.cat(fxs))
-        self.fy.append(torch.cat(fys))
         self.listed.append(torch.cat(counts))
         self.entries.append(_CORNERS * self.base[-1].numel())
         self.private_coords.append(torch.cat(privates) if privates else grid.new_zeros(0, 2))
+
+    def _unnormalise(self, g: Tensor) -> tuple[Tensor, Tensor]:
+        """Grid values [k, 2] -> pixel coordinates (x, y), each [k]: exactly grid_sample's (align_corners=True)
+        unnormalisation, in float32."""
+        hf, wf = self.feature_size
+        return (g[:, 0] + 1) * ((wf - 1) / 2), (g[:, 1] + 1) * ((hf - 1) / 2)
 
     def rows(self, cam: int) -> int:
         """Rows of camera ``cam``'s table."""
@@ -154,7 +157,7 @@ class SweepTable:
 
     @property
     def nbytes(self) -> int:
-        tensors = [*self.base, *self.fx, *self.fy, *self.private_coords, *self.listed]
+        tensors = [*self.base, *self.private_coords, *self.listed]
         size = sum(t.numel() * t.element_size() for t in tensors)
         for st in self._transposed:
             if st is not None:
@@ -197,11 +200,16 @@ class SweepTable:
             starts = list(range(0, self.points, points_per_chunk))
             stops = [min(s + points_per_chunk, self.points) for s in starts]
             per_cam, ends = [], []
+            full = self.points // points_per_chunk * points_per_chunk
             for listed in self.listed:
-                cum = torch.zeros(self.points + 1, dtype=torch.int64)
-                torch.cumsum(listed.cpu(), 0, out=cum[1:])
-                per_cam.append((cum[starts] * _CORNERS).tolist())
-                ends.append((cum[stops] * _CORNERS).tolist())
+                # Listed points per chunk, then their running sum (no cumulative sum over all points: 19 MB).
+                counts = torch.zeros(len(starts) + 1, dtype=torch.int64, device=listed.device)
+                counts[1 : full // points_per_chunk + 1] = listed[:full].view(-1, points_per_chunk).sum(1)
+                if full < self.points:
+                    counts[-1] = listed[full:].sum()
+                cum = (counts.cumsum(0) * _CORNERS).tolist()
+                per_cam.append(cum[:-1])
+                ends.append(cum[1:])
             self._bounds[points_per_chunk] = [
                 [s, e, *[v for cam in range(NUM_CAMERAS) for v in (per_cam[cam][i], ends[cam][i])]]
                 for i, (s, e) in enumerate(zip(starts, stops))
@@ -213,11 +221,21 @@ class SweepTable:
         """Camera ``cam``'s entry range in a :meth:`chunk_bounds` row (for the ``entries`` of :meth:`gather`)."""
         return bound[2 + 2 * cam], bound[3 + 2 * cam]
 
-    def _entries(self, cam: int, first: int, last: int) -> tuple[Tensor, Tensor]:
-        """Corner rows and weights of entries ``first:last`` (multiples of 4) of camera ``cam``: flat int32/float32."""
+    def _entries(self, cam: int, first: int, last: int, start: int, stop: int) -> tuple[Tensor, Tensor]:
+        """Corner rows and weights of entries ``first:last`` (multiples of 4) of camera ``cam``, those of its listed
+        points among points ``start:stop``: flat int32/float32."""
         k0, k1 = first // _CORNERS, last // _CORNERS
-        idx = (self.base[cam][k0:k1, None] + self.corner_offsets).view(-1)
-        fx, fy = self.fx[cam][k0:k1], self.fy[cam][k0:k1]
+        base = self.base[cam][k0:k1]
+        idx = (base[:, None] + self.corner_offsets).view(-1)
+        # The fractional offsets of the listed points, as the build computed them (zero for private rows).
+        keep = self.listed[cam][start:stop].nonzero()[:, 0]
+        if keep.numel() != k1 - k0:
+            raise ValueError(f"entries {first}:{last} are not those of points {start}:{stop} of camera {cam}")
+        x, y = self._unnormalise(self.grid[cam][start:stop].index_select(0, keep))
+        inside = base < self.image_rows
+        zero = torch.zeros((), dtype=x.dtype, device=x.device)
+        fx = torch.where(inside, x - x.floor(), zero)
+        fy = torch.where(inside, y - y.floor(), zero)
         gx, gy = 1 - fx, 1 - fy
         weights = torch.empty(k1 - k0, _CORNERS, dtype=fx.dtype, device=fx.device)
         torch.mul(gx, gy, out=weights[:, 0])
@@ -238,7 +256,7 @@ class SweepTable:
         if entries is None:
             listed = self.listed[cam]
             entries = (_CORNERS * int(listed[:start].sum()), _CORNERS * int(listed[:stop].sum()))
-        idx, weights = self._entries(cam, *entries)
+        idx, weights = self._entries(cam, *entries, start, stop)
         bags = self.listed[cam][start:stop].to(torch.int32)
         offsets = (torch.cumsum(bags, 0, dtype=torch.int32) - bags) * _CORNERS  # each bag's first entry
         return [F.embedding_bag(idx, t, offsets, per_sample_weights=weights.to(t.dtype), mode="sum") for t in tables]
@@ -247,7 +265,7 @@ class SweepTable:
         """The sampling of camera ``cam`` as a sparse CSR matrix transposed, [rows, points] (for gradients)."""
         st = self._transposed[cam]
         if st is None:
-            idx, weights = self._entries(cam, 0, self.entries[cam])
+            idx, weights = self._entries(cam, 0, self.entries[cam], 0, self.points)
             counts = self.listed[cam].to(torch.int64) * _CORNERS
             cols = torch.repeat_interleave(torch.arange(self.points, device=self.device), counts)
             keep = weights != 0

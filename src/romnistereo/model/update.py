@@ -136,8 +136,9 @@ class MotionEncoder(nn.Module):
         # two branches' last ReLU runs on their concatenation, so that training keeps one copy of it, not two.
         cor = self.convc2(cheap(rc, self._corr_layer, corr))
         dep = self.convd2(cheap(rc, self._index_layer, index))
-        out = F.relu(self.conv(F.relu(torch.cat([cor, dep], dim=1), inplace=True)), inplace=True)
-        return [out, index]
+        both = F.relu(torch.cat([cor, dep], dim=1), inplace=True)
+        del cor, dep  # not held through the 128 -> 127 conv (inference peak memory)
+        return [F.relu(self.conv(both), inplace=True), index]
 
     def _corr_layer(self, corr: Tensor) -> Tensor:
         return F.relu(self.convc1(corr), inplace=True)
@@ -206,6 +207,7 @@ class UpdateBlock(nn.Module):
         with CheapRecompute(recompute_cheap) as rc:
             motion = self.encoder.features(corr, index, rc)
             net = self.gru(net, [inp, *motion], rc)
+            del motion  # 128 channels: not held through the heads (at paper size it was part of the inference peak)
             delta = self.depth_head(net, rc)
             if no_upsample:
                 return net, delta, None
