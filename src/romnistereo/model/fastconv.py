@@ -124,6 +124,21 @@ def _transform_tiles(m: Tensor, tiles: Tensor) -> Tensor:
 WINOGRAD_WGRAD_TILE_ROWS = 4
 
 
+def _fill_rows(slab: Tensor, src: Tensor, first: int, count: int, left: int) -> None:
+    """Rows ``first .. first + count`` of ``src`` [B, C, H, W] into the leading rows of ``slab`` [B, C, R, W'],
+    columns from ``left``: rows outside ``src`` become zeros (the columns outside it are zero from the slab's
+    allocation, as every call writes the same columns)."""
+    h, w = src.shape[-2:]
+    lo, hi = max(first, 0), min(first + count, h)
+    if lo > first:
+        slab[:, :, : lo - first].zero_()
+    if hi > lo:
+        slab[:, :, lo - first : hi - first, left : left + w].copy_(src[:, :, lo:hi])
+    end = max(hi - first, 0)
+    if end < count:
+        slab[:, :, end:count].zero_()
+
+
 def winograd_weight_grad(x: Tensor, grad: Tensor, padding: tuple[int, int]) -> Tensor:
     """The weight gradient of a 3x3, stride-1 conv: x [B, I, H, W] (its input), grad [B, O, Ho, Wo] (the gradient of
     its output, padding (ph, pw)) -> [O, I, 3, 3].
@@ -138,21 +153,25 @@ def winograd_weight_grad(x: Tensor, grad: Tensor, padding: tuple[int, int]) -> T
     ph, pw = padding
     ty, tx = -(-ho // 6), -(-wo // 6)
     a, bt, kg = _winograd_transforms(x.dtype, x.device)
-    # Zero rows and columns past the edge of the output gradient add nothing; the input gets the conv's padding.
-    gp = F.pad(grad, (0, 6 * tx - wo, 0, 6 * ty - ho))
-    xp = F.pad(x, (pw, 6 * tx + 2 - w - pw, ph, 6 * ty + 2 - h - ph))
-    sg, sx = gp.stride(), xp.stride()
+    # The tiles are read from two slabs holding one chunk's rows each: the output gradient's, zero past its edges,
+    # and the input's with the conv's padding. Padded copies of the whole maps (14 MB each at 128 channels and
+    # 80x320) were fresh memory on every call: zero-filling them took ~0.4 s of a paper-size training step, most
+    # of it page faults.
+    rows_max = min(WINOGRAD_WGRAD_TILE_ROWS, ty)
+    gs = grad.new_zeros(b, o, 6 * rows_max, 6 * tx)
+    xs = x.new_zeros(b, i, 6 * rows_max + 2, 6 * tx + 2)
+    sg, sx = gs.stride(), xs.stride()
     m = x.new_zeros(64, o, i)
     for y0 in range(0, ty, WINOGRAD_WGRAD_TILE_ROWS):
         rows = min(WINOGRAD_WGRAD_TILE_ROWS, ty - y0)
         tiles = b * rows * tx
+        _fill_rows(gs, grad, 6 * y0, 6 * rows, 0)
+        _fill_rows(xs, x, 6 * y0 - ph, 6 * rows + 2, pw)
         # Output-gradient tiles [O, 6, 6, tiles] -> [O, 64, tiles]; overlapping 8x8 input tiles at stride 6
         # [I, 8, 8, tiles] -> [I, 64, tiles].
-        g = gp.as_strided((o, 6, 6, b, rows, tx), (sg[1], sg[2], sg[3], sg[0], 6 * sg[2], 6 * sg[3]),
-                          gp.storage_offset() + 6 * y0 * sg[2])
+        g = gs.as_strided((o, 6, 6, b, rows, tx), (sg[1], sg[2], sg[3], sg[0], 6 * sg[2], 6 * sg[3]))
         u = _transform_tiles(a, g.reshape(o, 6, 6, tiles).contiguous())
-        cols = xp.as_strided((i, 8, 8, b, rows, tx), (sx[1], sx[2], sx[3], sx[0], 6 * sx[2], 6 * sx[3]),
-                             xp.storage_offset() + 6 * y0 * sx[2])
+        cols = xs.as_strided((i, 8, 8, b, rows, tx), (sx[1], sx[2], sx[3], sx[0], 6 * sx[2], 6 * sx[3]))
         v = _transform_tiles(bt, cols.reshape(i, 8, 8, tiles).contiguous())
         m.baddbmm_(u.permute(1, 0, 2), v.permute(1, 2, 0))  # [64, O, I]
     return torch.mm(kg, m.view(64, o * i)).view(3, 3, o, i).permute(2, 3, 0, 1).contiguous()
