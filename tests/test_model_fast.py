@@ -296,6 +296,25 @@ def test_single_input_convs_match_torch(batch: int, cin: int, cout: int, k: int,
                                rtol=1e-4, atol=1e-3)
 
 
+@pytest.mark.parametrize(("k", "stride", "size"), [(5, 2, (48, 64)), (5, 2, (47, 63)), (3, 3, (50, 61))])
+def test_strided_single_input_convs_match_torch(k: int, stride: int, size: tuple[int, int]) -> None:
+    """The extractor's first layer (grey input, 5x5, stride 2) takes the im2col weight gradient too, odd sizes
+    included: values and weight / bias / input gradients equal F.conv2d's."""
+    torch.manual_seed(0)
+    x = torch.randn(2, 1, *size, requires_grad=True)
+    w = torch.randn(4, 1, k, k, requires_grad=True)
+    b = torch.randn(4, requires_grad=True)
+    y = fastconv.conv2d(x, w, b, k // 2, stride)
+    assert type(y.grad_fn).__name__ == "_SingleInputConvBackward"
+    ref = F.conv2d(x, w, b, stride, k // 2)
+    torch.testing.assert_close(y, ref, rtol=1e-5, atol=1e-4)
+    g = torch.randn_like(ref)
+    for a, e in zip(torch.autograd.grad(y, [x, w, b], g), torch.autograd.grad(ref, [x, w, b], g)):
+        torch.testing.assert_close(a, e, rtol=1e-4, atol=1e-3)
+    with torch.no_grad():  # inference: torch's own conv
+        assert torch.equal(fastconv.conv2d(x, w, b, k // 2, stride), F.conv2d(x, w, b, stride, k // 2))
+
+
 @pytest.mark.parametrize("pad", [(1, 1), (1, 0), (0, 2)])
 @pytest.mark.parametrize("tile_rows", [1, 2, 4])
 def test_winograd_weight_gradient_matches_the_direct_one(pad: tuple[int, int], tile_rows: int,

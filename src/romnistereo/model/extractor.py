@@ -77,6 +77,9 @@ class ConvBNReLU(nn.Module):
         # Winograd (NNPACK) takes NCHW only; a channels-last input stays on oneDNN rather than pay a conversion.
         if self.winograd_eligible and x.is_contiguous():
             return fastconv.conv2d(x, weight, bias, c.padding)
+        if c.in_channels == 1 and c.dilation == (1, 1) and c.groups == 1 and c.stride[0] == c.stride[1]:
+            # The first layer of grey input: its weight gradient as an im2col product (fastconv).
+            return fastconv.conv2d(x, weight, bias, c.padding, c.stride[0])
         return F.conv2d(x, weight, bias, c.stride, c.padding, c.dilation, c.groups)
 
 

@@ -241,17 +241,45 @@ class _WinogradConv(torch.autograd.Function):
         return grad_x, grad_w, grad_b, None
 
 
+#: Values of the im2col matrix per chunk of output rows in :func:`_single_input_weight_grad` (4 MB: it stays in the
+#: caches; the whole matrix at 4 x 768x800, 5x5, was 61 MB of fresh memory and 3x slower).
+IM2COL_CHUNK_ELEMENTS = 1 << 20
+
+
+def _single_input_weight_grad(x: Tensor, grad: Tensor, kernel: tuple[int, int], padding: tuple[int, int],
+                              stride: int) -> Tensor:
+    """The weight gradient [O, kh*kw] of a conv with one input channel: x [B, 1, H, W], grad [B, O, Ho, Wo]; the
+    output gradient times the input's im2col, in chunks of output rows."""
+    b, _, h, _ = x.shape
+    o, ho, wo = grad.shape[1:]
+    kh, kw = kernel
+    ph, pw = padding
+    rows = max(1, IM2COL_CHUNK_ELEMENTS // (b * kh * kw * wo))
+    out = x.new_zeros(o, kh * kw)
+    for r0 in range(0, ho, rows):
+        r1 = min(ho, r0 + rows)
+        first, stop = r0 * stride - ph, (r1 - 1) * stride - ph + kh  # the input rows under output rows r0:r1
+        slab = x[:, :, max(first, 0) : min(stop, h)]
+        if first < 0 or stop > h:
+            slab = F.pad(slab, (0, 0, max(-first, 0), max(stop - h, 0)))
+        cols = F.unfold(slab, (kh, kw), padding=(0, pw), stride=stride)  # [B, kh*kw, (r1 - r0) * Wo]
+        out += torch.matmul(grad[:, :, r0:r1].reshape(b, o, -1), cols.transpose(1, 2)).sum(0)
+    return out
+
+
 class _SingleInputConv(torch.autograd.Function):
-    """A stride-1 conv with ONE input channel (the motion encoder's 7x7 1 -> 64): oneDNN's forward, but the weight
-    gradient as the product of the output gradient with the input's im2col ([k*k, pixels], small for one channel):
-    24 -> 8 ms at 80x320."""
+    """A conv with ONE input channel (the motion encoder's 7x7 1 -> 64, the extractor's 5x5 stride-2 1 -> C): oneDNN's
+    forward, but the weight gradient as the product of the output gradient with the input's im2col ([k*k, pixels],
+    small for one channel): 24 -> 8 ms at 80x320 (7x7), ~126 -> ~25 ms at 4 x 768x800 (5x5, stride 2)."""
 
     @staticmethod
-    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, int]) -> Tensor:  # noqa: ANN001
+    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, int],  # noqa: ANN001
+                stride: int = 1) -> Tensor:
         ctx.save_for_backward(x, weight)
         ctx.padding = padding
+        ctx.stride = stride
         ctx.has_bias = bias is not None
-        return F.conv2d(x, weight, bias, 1, padding)
+        return F.conv2d(x, weight, bias, stride, padding)
 
     @staticmethod
     def backward(ctx, grad: Tensor):  # noqa: ANN001, ANN205
@@ -261,14 +289,13 @@ class _SingleInputConv(torch.autograd.Function):
         grad_x = grad_w = grad_b = None
         if ctx.needs_input_grad[0]:
             grad_x = torch.ops.aten.convolution_backward(
-                grad, x, weight, None, [1, 1], list(ctx.padding), [1, 1], False, [0, 0], 1, [True, False, False])[0]
+                grad, x, weight, None, [ctx.stride] * 2, list(ctx.padding), [1, 1], False, [0, 0], 1,
+                [True, False, False])[0]
         if ctx.needs_input_grad[1]:
-            cols = F.unfold(x, (kh, kw), padding=ctx.padding)  # [B, kh*kw, pixels]
-            g = grad.view(grad.shape[0], o, -1)
-            grad_w = torch.matmul(g, cols.transpose(1, 2)).sum(0).view_as(weight)
+            grad_w = _single_input_weight_grad(x, grad, (kh, kw), ctx.padding, ctx.stride).view_as(weight)
         if ctx.has_bias and ctx.needs_input_grad[2]:
             grad_b = grad.sum((0, 2, 3))
-        return grad_x, grad_w, grad_b, None
+        return grad_x, grad_w, grad_b, None, None
 
 
 def single_output_conv2d(x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, int]) -> Tensor:
@@ -294,12 +321,17 @@ def would_use_winograd(x: Tensor, weight: Tensor) -> bool:
             and winograd_enabled())
 
 
-def conv2d(x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, int] | int) -> Tensor:
-    """``F.conv2d(x, weight, bias, stride=1, padding=padding)`` (no dilation, one group), Winograd where possible.
+def conv2d(x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, int] | int, stride: int = 1) -> Tensor:
+    """``F.conv2d(x, weight, bias, stride, padding)`` (no dilation, one group), Winograd where possible.
 
-    ``padding`` must not exceed ``kernel - 1`` (true for 'same' padding).
+    ``padding`` must not exceed ``kernel - 1`` (true for 'same' padding). Strided convs take only the
+    one-input-channel path (its im2col weight gradient), else ``F.conv2d``.
     """
     pad = (padding, padding) if isinstance(padding, int) else (int(padding[0]), int(padding[1]))
+    if stride != 1:
+        if (_fast_allowed(x, weight) and weight.shape[1] == 1 and torch.is_grad_enabled() and weight.requires_grad):
+            return _SingleInputConv.apply(x, weight, bias, pad, stride)
+        return F.conv2d(x, weight, bias, stride, pad)
     if _fast_allowed(x, weight):
         kh, kw = weight.shape[-2:]
         if weight.shape[0] == 1 and kh * kw > 1:
