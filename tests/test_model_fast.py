@@ -296,6 +296,26 @@ def test_single_input_convs_match_torch(batch: int, cin: int, cout: int, k: int,
                                rtol=1e-4, atol=1e-3)
 
 
+@pytest.mark.parametrize("batch", [1, 2])
+@pytest.mark.parametrize(("cin", "cout", "bias", "x_grad"), [(128, 36, True, True), (36, 64, True, False),
+                                                             (16, 9, False, True)])
+def test_pointwise_convs_match_torch(batch: int, cin: int, cout: int, bias: bool, x_grad: bool) -> None:
+    """1x1 convs in training (the mask head's, the motion encoder's first, the residual head's taps): the backward
+    as matrix products, values and all gradients equal F.conv2d's."""
+    torch.manual_seed(0)
+    x = torch.randn(batch, cin, 40, 64, requires_grad=x_grad)
+    w = torch.randn(cout, cin, 1, 1, requires_grad=True)
+    b = torch.randn(cout, requires_grad=True) if bias else None
+    inputs = ([x] if x_grad else []) + [w] + ([b] if bias else [])
+    y = fastconv.conv2d(x, w, b, 0)
+    assert type(y.grad_fn).__name__ == "_PointwiseConvBackward"
+    ref = F.conv2d(x, w, b)
+    torch.testing.assert_close(y, ref, rtol=1e-5, atol=1e-4)
+    g = torch.randn_like(ref)
+    for a, e in zip(torch.autograd.grad(y, inputs, g), torch.autograd.grad(ref, inputs, g)):
+        torch.testing.assert_close(a, e, rtol=1e-4, atol=1e-3)
+
+
 @pytest.mark.parametrize(("k", "stride", "size"), [(5, 2, (48, 64)), (5, 2, (47, 63)), (3, 3, (50, 61))])
 def test_strided_single_input_convs_match_torch(k: int, stride: int, size: tuple[int, int]) -> None:
     """The extractor's first layer (grey input, 5x5, stride 2) takes the im2col weight gradient too, odd sizes

@@ -16,7 +16,8 @@ is switched off for the process with a warning), is ``F.conv2d``. Gradients: the
 Winograd conv (of the output gradient with the flipped, transposed kernel); the weight gradient of a conv with
 at least :data:`WINOGRAD_WGRAD_MIN_CHANNELS` inputs and outputs is a Winograd F(3x3, 6x6) product
 (:func:`winograd_weight_grad`, 1.4-1.9x faster than oneDNN's there), other weight gradients and the bias gradient
-come from PyTorch's ``convolution_backward``.
+come from PyTorch's ``convolution_backward``. The backward of a 1x1 conv is two matrix products
+(:class:`_PointwiseConv`); a conv of one input channel (any stride) gets an im2col weight gradient.
 """
 
 from __future__ import annotations
@@ -298,13 +299,43 @@ class _SingleInputConv(torch.autograd.Function):
         return grad_x, grad_w, grad_b, None, None
 
 
+class _PointwiseConv(torch.autograd.Function):
+    """A 1x1 conv: oneDNN's forward, the backward as two matrix products over the pixels (dx = W^T dy, dW = dy x^T),
+    2-5x faster than oneDNN's backward at 80x320 (128 -> 36: 29 vs 8 ms, 128 -> 9: 27 vs 6 ms, 36 -> 64: 3.5 vs
+    1.6 ms; BENCHMARKS.md)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:  # noqa: ANN001
+        ctx.save_for_backward(x, weight)
+        ctx.has_bias = bias is not None
+        return F.conv2d(x, weight, bias)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):  # noqa: ANN001, ANN205
+        x, weight = ctx.saved_tensors
+        b, i = x.shape[:2]
+        o = weight.shape[0]
+        g = grad.contiguous().view(b, o, -1)
+        grad_x = grad_w = grad_b = None
+        if ctx.needs_input_grad[0]:
+            # bmm writes [B, I, pixels] directly (matmul would fold it into one product and transpose the result).
+            grad_x = torch.bmm(weight.view(o, i).t().expand(b, i, o), g).view(x.shape)
+        if ctx.needs_input_grad[1]:
+            xs = x.contiguous().view(b, i, -1)
+            grad_w = torch.mm(g[0], xs[0].t()) if b == 1 else torch.bmm(g, xs.transpose(1, 2)).sum(0)
+            grad_w = grad_w.view_as(weight)
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            grad_b = g.sum((0, 2))
+        return grad_x, grad_w, grad_b
+
+
 def single_output_conv2d(x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, int]) -> Tensor:
     """A conv with ONE output channel (the residual depth head, 128 -> 1, 3x3) as a 1x1 conv to kh*kw maps and
     their shifted sum (4x faster than oneDNN's direct kernel for it, see BENCHMARKS.md). Differentiable."""
     b, _, h, w = x.shape
     kh, kw = weight.shape[-2:]
     ph, pw = padding
-    taps = F.conv2d(x, weight[0].permute(1, 2, 0).reshape(kh * kw, -1, 1, 1))  # [B, kh*kw, h, w]
+    taps = conv2d(x, weight[0].permute(1, 2, 0).reshape(kh * kw, -1, 1, 1), None, 0)  # [B, kh*kw, h, w]
     taps = F.pad(taps, (pw, pw, ph, ph))
     ho, wo = h + 2 * ph - kh + 1, w + 2 * pw - kw + 1
     out = taps[:, :1, :ho, :wo].clone() if bias is None else taps[:, :1, :ho, :wo] + bias.view(1, 1, 1, 1)
@@ -338,6 +369,9 @@ def conv2d(x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, i
             return single_output_conv2d(x, weight, bias, pad)
         if weight.shape[1] == 1 and kh * kw > 1 and torch.is_grad_enabled() and weight.requires_grad:
             return _SingleInputConv.apply(x, weight, bias, pad)
+        if (kh, kw) == (1, 1) and pad == (0, 0) and torch.is_grad_enabled() and (
+                x.requires_grad or weight.requires_grad or (bias is not None and bias.requires_grad)):
+            return _PointwiseConv.apply(x, weight, bias)
         if pad[0] <= 2 and pad[1] <= 2 and would_use_winograd(x, weight):
             try:
                 if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad
