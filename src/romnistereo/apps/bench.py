@@ -890,8 +890,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup", type=int, default=1, help="untimed runs first")
     p.add_argument("--iters", type=int, default=12, help="recurrent iterations")
     p.add_argument("--threads", type=int, help="torch threads in the workers (default: torch's default)")
-    p.add_argument("--omp-passive", action="store_true", help="OMP_WAIT_POLICY=PASSIVE in the workers (steadier "
-                   "timings on a shared, loaded machine: OpenMP threads then sleep instead of spinning)")
+    p.add_argument("--omp-passive", action="store_true", help="OMP_WAIT_POLICY=PASSIVE in the workers even where "
+                   "the environment sets another policy (without one it is PASSIVE already, see romnistereo.apps; "
+                   "OMP_WAIT_POLICY=ACTIVE measures spinning OpenMP threads)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--weights", action="append", help="official-format checkpoint(s) (.pth) to load into both, "
                    "as PATH (its base_channel picks the cases) or C=PATH; default: a seeded random init")
@@ -936,6 +937,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.cache_dir:
         args.cache_dir = os.path.join(tmp, "cache")
     machine = machine_info()
+    machine["omp_wait_policy"] = env.get("OMP_WAIT_POLICY")  # the workers' (romnistereo.apps defaults it to PASSIVE)
     command = " ".join(["romni-bench", *(argv if argv is not None else sys.argv[1:])])
     # The JSON file: one entry per case, keyed by the case name (each entry also names the machine and command).
     report: dict[str, Any] = {}
