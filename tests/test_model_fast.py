@@ -296,6 +296,29 @@ def test_single_input_convs_match_torch(batch: int, cin: int, cout: int, k: int,
                                rtol=1e-4, atol=1e-3)
 
 
+def test_banked_initial_context_gives_the_same_values_and_gradients() -> None:
+    """The adaptive context's first plane read through the bank (training): the same hidden state and context, and
+    the same gradients for the volume and the state conv, as the plain read, with lookups banked alongside."""
+    from romnistereo.model.context import AdaptiveContext
+
+    torch.manual_seed(0)
+    ctx = AdaptiveContext(channels=5, hidden_channels=10).train()
+    storage = torch.randn(2, 3, 7, 6, 5, requires_grad=True)  # [B, h, w, n, C]
+    volume = storage.permute(0, 4, 1, 2, 3)
+    index = torch.rand(2, 1, 3, 7) * 5
+
+    def run(bank: GradientBank | None) -> list[torch.Tensor]:
+        hidden, first = ctx.initial(volume, bank=bank) if bank is not None else ctx.initial(volume)
+        later = ctx.lookup(volume, index, bank=bank)
+        loss = (hidden * hidden).sum() + (first * first).sum() + (later * later).sum()
+        return [hidden, first, *torch.autograd.grad(loss, [storage, *ctx.parameters()])]
+
+    plain, banked = run(None), run(GradientBank(storage))
+    for a, b in zip(plain, banked):
+        torch.testing.assert_close(a, b)
+    assert banked[1].is_contiguous()  # NCHW, as the update block's convs want
+
+
 @pytest.mark.parametrize("batch", [1, 2])
 @pytest.mark.parametrize(("cin", "cout", "bias", "x_grad"), [(128, 36, True, True), (36, 64, True, False),
                                                              (16, 9, False, True)])

@@ -72,6 +72,15 @@ def _read_planes_backward(buffer: Tensor, grad: Tensor, first: Tensor, w0: Tenso
     rows.index_add_(0, first + 1, grad * w1)
 
 
+def _first_plane(storage: Tensor) -> Tensor:
+    """Plane 0 of a channels-last volume's storage [B, h, w, n, C] -> [B, C, h, w] (contiguous)."""
+    return storage[..., 0, :].permute(0, 3, 1, 2).contiguous()
+
+
+def _first_plane_backward(buffer: Tensor, grad: Tensor) -> None:
+    buffer[..., 0, :].add_(grad.permute(0, 2, 3, 1))
+
+
 def _sample_channels_last(
     volume: Tensor, index: Tensor, i0: Tensor, w0: Tensor, w1: Tensor, zero_beyond_last_plane: bool,
     bank: GradientBank | None,
@@ -127,10 +136,15 @@ class AdaptiveContext(ContextModule):
         self.zero_beyond_last_plane = zero_beyond_last_plane
         self.state_conv = ConvBNReLU(channels, hidden_channels, 1, padding=0, relu=False)
 
-    def initial(self, context_volume: Tensor) -> tuple[Tensor, Tensor]:
+    def initial(self, context_volume: Tensor, bank: GradientBank | None = None) -> tuple[Tensor, Tensor]:
+        """``bank``: optional :class:`GradientBank` of the volume's channels-last storage: the first plane's
+        gradient then goes into the lookups' buffer (not into a zero volume of its own that autograd adds to it)."""
         # Contiguous (NCHW): a channels-last volume's plane would hand its layout to the hidden state, and from there
         # to every update-block conv, whose weight gradients are ~3x slower on channels-last inputs.
-        context = context_volume[..., 0].contiguous()
+        if bank is not None and bank.active:
+            context = bank.read(_first_plane, _first_plane_backward)
+        else:
+            context = context_volume[..., 0].contiguous()
         return torch.tanh(self.state_conv(context)), torch.relu(context)
 
     def lookup(self, context_volume: Tensor, index: Tensor, bank: GradientBank | None = None) -> Tensor:

@@ -249,15 +249,16 @@ class RomniStereo(nn.Module):
             del target
         del feats
 
-        with amp():
-            net, inp = self.context.initial(context_volume)
-        net = net.float()
-
-        h, w = context_volume.shape[2:4]
-        # Training: the context lookups' gradients go into one buffer (see romnistereo.model.gradbank).
+        # Training: the context reads' gradients (first plane, lookups) go into one buffer (romnistereo.model.gradbank).
         bank = None
         if fused and isinstance(self.context, AdaptiveContext) and reference.requires_grad:
             bank = GradientBank(reference)
+        with amp():
+            net, inp = self.context.initial(context_volume, bank=bank) if bank is not None else \
+                self.context.initial(context_volume)
+        net = net.float()
+
+        h, w = context_volume.shape[2:4]
         index = context_volume.new_zeros(b, 1, h, w, dtype=torch.float32)
         predictions: list[Tensor] = []
         for itr in range(iters):
