@@ -81,8 +81,9 @@ class SweepTable:
     private-row points) the table row of its top-left corner (``base``, int32): about 3 bytes per point and camera.
     The bilinear weights are recomputed from the grids for each piece that is sampled (exactly as the build
     computes them): storing them took 42 of the table's 73 MB at paper size, which added to the inference's peak
-    memory, for ~1 % of its time. The table therefore keeps a reference to ``grids``; their owner must not change
-    them in place (:meth:`RomniStereo.sweep_table` builds a new table when their version changes).
+    memory (the fused pass with the recomputation and 8-wide tables: 0.25-0.30 s, against 0.29-0.38 s before).
+    The table therefore keeps a reference to ``grids``; their owner must not change them in place
+    (:meth:`RomniStereo.sweep_table` builds a new table when their version changes).
 
     Table rows of camera ``cam``: ``(Hf+2) * (Wf+2)`` bordered pixels (row ``(y+1)*(Wf+2) + x+1`` for pixel
     (x, y)), then ``num_private[cam]`` private rows, then ``Wf+3`` zero rows (so a private row's unused
