@@ -359,25 +359,21 @@ def conv2d(x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, i
     one-input-channel path (its im2col weight gradient), else ``F.conv2d``.
     """
     pad = (padding, padding) if isinstance(padding, int) else (int(padding[0]), int(padding[1]))
-    if stride != 1:
-        if (_fast_allowed(x, weight) and weight.shape[1] == 1 and torch.is_grad_enabled() and weight.requires_grad):
-            return _SingleInputConv.apply(x, weight, bias, pad, stride)
-        return F.conv2d(x, weight, bias, stride, pad)
     if _fast_allowed(x, weight):
         kh, kw = weight.shape[-2:]
-        if weight.shape[0] == 1 and kh * kw > 1:
+        needs_grad = torch.is_grad_enabled() and (
+            x.requires_grad or weight.requires_grad or (bias is not None and bias.requires_grad))
+        if stride == 1 and weight.shape[0] == 1 and kh * kw > 1:
             return single_output_conv2d(x, weight, bias, pad)
         if weight.shape[1] == 1 and kh * kw > 1 and torch.is_grad_enabled() and weight.requires_grad:
-            return _SingleInputConv.apply(x, weight, bias, pad)
-        if (kh, kw) == (1, 1) and pad == (0, 0) and torch.is_grad_enabled() and (
-                x.requires_grad or weight.requires_grad or (bias is not None and bias.requires_grad)):
+            return _SingleInputConv.apply(x, weight, bias, pad, stride)
+        if stride == 1 and (kh, kw) == (1, 1) and pad == (0, 0) and needs_grad:
             return _PointwiseConv.apply(x, weight, bias)
-        if pad[0] <= 2 and pad[1] <= 2 and would_use_winograd(x, weight):
+        if stride == 1 and pad[0] <= 2 and pad[1] <= 2 and would_use_winograd(x, weight):
             try:
-                if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad
-                                                or (bias is not None and bias.requires_grad)):
+                if needs_grad:
                     return _WinogradConv.apply(x, weight, bias, pad)
                 return _nnpack(x, weight, bias, pad)
             except RuntimeError as err:
                 _disable(err)
-    return F.conv2d(x, weight, bias, 1, pad)
+    return F.conv2d(x, weight, bias, stride, pad)
