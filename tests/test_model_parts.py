@@ -264,6 +264,35 @@ def test_corr_lookup_gradient_matches_the_grid_sample_lookup() -> None:
     torch.testing.assert_close(got, expected)
 
 
+def test_corr_lookup_keeps_only_the_estimate_for_its_backward_pass() -> None:
+    """In training a lookup keeps the estimate [B, h, w] and the pyramid's per-level constants, not its taps
+    ([B, h, w, levels, 2r+2] int64, recomputed in the backward pass; 113 MB over 12 iterations at paper size)."""
+    h, w, n, levels, radius = 3, 4, 16, 4, 4
+    corr = torch.randn(1, h, w, n, requires_grad=True)
+    index = torch.rand(1, 1, h, w) * n
+    out = CorrPyramid.from_correlation(corr, num_levels=levels, radius=radius)(index)
+    todo, reads = [out.grad_fn], []
+    while todo:
+        node = todo.pop()
+        if node is None:
+            continue
+        if type(node).__name__ == "_ReadBackward":
+            reads.append(node)
+        todo += [f for f, _ in node.next_functions]
+    assert len(reads) == 1
+    kept = [t for t in _leaves(reads[0].args) if isinstance(t, torch.Tensor)]
+    assert max(t.numel() for t in kept) == h * w
+    assert sum(t.numel() for t in kept) <= h * w + 3 * levels + 2 * radius + 2
+
+
+def _leaves(args: tuple) -> list:
+    """The leaves of nested tuples/lists."""
+    out = []
+    for a in args:
+        out += _leaves(a) if isinstance(a, (tuple, list)) else [a]
+    return out
+
+
 @pytest.mark.parametrize(("shape", "momentum"), [((3, 4, 10, 14), 0.1), ((1, 3, 5, 7), None), ((2, 8, 6, 6), 0.3)])
 def test_channels_last_batch_norm_matches_batchnorm2d(shape: tuple[int, ...], momentum: float | None) -> None:
     """The tiled channels-last BatchNorm (extractor, CPU training) gives nn.BatchNorm2d's output, gradients and

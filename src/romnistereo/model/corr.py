@@ -11,17 +11,33 @@ from torch import Tensor
 from romnistereo.model.gradbank import GradientBank
 
 
-def _lookup(flat: Tensor, taps: Tensor, frac: Tensor) -> Tensor:
-    """flat [B, h, w, P], taps [B, h, w, L, T] long (T = 2r+2 integer taps per level), frac [B, h, w, L] ->
-    [B, h, w, L, T-1]: sample k lies between taps k and k+1, with the same fractional part for every k."""
+def _taps(pos: Tensor, consts: tuple[Tensor, Tensor, Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+    """pos [B, h, w] (level-0 planes) -> (taps [B, h, w, L, T] long: the T = 2r+2 integer taps of every level, as
+    indices into the pyramid's flat tensor; frac [B, h, w, L]: the fractional position, the same for every tap)."""
+    scale, first, upper, offsets = consts
+    x = pos[..., None] * scale  # [B, h, w, L]; exact: powers of two
+    x0 = torch.floor(x)
+    # Integer taps x0-r .. x0+r+1 of every level; -1 and n_l are that level's zero planes, beyond is clamped there.
+    tap = torch.clamp(x0[..., None] + offsets, min=-1)
+    tap = torch.minimum(tap, upper).add_(first)
+    return tap.long(), x - x0
+
+
+def _lookup(flat: Tensor, pos: Tensor, consts: tuple[Tensor, Tensor, Tensor, Tensor]) -> Tensor:
+    """flat [B, h, w, P], pos [B, h, w] -> [B, h, w, L, T-1]: sample k lies between taps k and k+1 (see
+    :func:`_taps`)."""
+    taps, frac = _taps(pos, consts)
     vals = torch.gather(flat, -1, taps.flatten(-2)).view(taps.shape)
-    return torch.lerp(vals[..., :-1], vals[..., 1:], frac[..., None])
+    return torch.lerp(vals[..., :-1], vals[..., 1:], frac.to(flat.dtype)[..., None])
 
 
-def _lookup_backward(buffer: Tensor, grad: Tensor, taps: Tensor, frac: Tensor) -> None:
+def _lookup_backward(buffer: Tensor, grad: Tensor, pos: Tensor, consts: tuple[Tensor, Tensor, Tensor, Tensor]) -> None:
+    # The taps are recomputed from the estimate: keeping them was 9.4 MB per iteration at paper size (int64 taps
+    # and their fractions), 113 MB of a training step's peak over 12 iterations, for ~1 ms of recomputation each.
+    taps, frac = _taps(pos, consts)
     # Each tap's gradient from the two samples beside it, then one scatter (the lerp of overlapping slices would
     # zero-fill a full tap tensor per slice and add them).
-    weight = frac[..., None]
+    weight = frac.to(grad.dtype)[..., None]
     g = grad.new_empty(taps.shape)
     torch.mul(grad, 1 - weight, out=g[..., :-1])
     g[..., -1:].zero_()
@@ -112,12 +128,5 @@ class CorrPyramid:
         b, _, h, w = index.shape
         # A NaN estimate (diverged training) reads zeros instead of an out-of-range gather; the loss check names it.
         pos = torch.nan_to_num(index[:, 0], nan=-1e4, posinf=1e4, neginf=-1e4)  # [B, h, w]
-        scale, first, upper, offsets = self._consts(pos.device, pos.dtype)
-        x = pos[..., None] * scale  # [B, h, w, L]; exact: powers of two
-        x0 = torch.floor(x)
-        frac = (x - x0).to(self.flat.dtype)
-        # Integer taps x0-r .. x0+r+1 of every level; -1 and n_l are that level's zero planes, beyond is clamped there.
-        tap = torch.clamp(x0[..., None] + offsets, min=-1)
-        tap = torch.minimum(tap, upper).add_(first)
-        out = self._bank.read(_lookup, _lookup_backward, tap.long(), frac)
+        out = self._bank.read(_lookup, _lookup_backward, pos, self._consts(pos.device, pos.dtype))
         return out.view(b, h, w, -1).permute(0, 3, 1, 2).contiguous()
