@@ -264,6 +264,30 @@ def test_corr_lookup_gradient_matches_the_grid_sample_lookup() -> None:
     torch.testing.assert_close(got, expected)
 
 
+def test_fused_batch_norm_relu_matches_batchnorm2d_then_relu() -> None:
+    """The channels-last BatchNorm with its ReLU fused (the extractor's training path), then a conv:
+    nn.BatchNorm2d + ReLU's values, gradients and statistics."""
+    torch.manual_seed(0)
+    reference = nn.BatchNorm2d(4)
+    with torch.no_grad():
+        reference.weight.uniform_(0.5, 1.5)
+        reference.bias.normal_()
+    ours = copy.deepcopy(reference)
+    w = torch.randn(3, 4, 3, 3, requires_grad=True)
+    x = torch.randn(2, 4, 9, 13).contiguous(memory_format=torch.channels_last).requires_grad_()
+    expected = F.conv2d(F.relu(reference(x)), w, padding=1)
+    a = clbatchnorm.batch_norm(x, ours, relu=True)
+    got = F.conv2d(a, w, padding=1)
+    assert a.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+    g = torch.randn_like(got)
+    for a_, e in zip(torch.autograd.grad(got, [x, w, ours.weight, ours.bias], g),
+                     torch.autograd.grad(expected, [x, w, reference.weight, reference.bias], g)):
+        torch.testing.assert_close(a_, e, rtol=1e-4, atol=1e-4)
+    for name in ("running_mean", "running_var", "num_batches_tracked"):
+        torch.testing.assert_close(getattr(ours, name), getattr(reference, name))
+
+
 def test_corr_lookup_keeps_only_the_estimate_for_its_backward_pass() -> None:
     """In training a lookup keeps the estimate [B, h, w] and the pyramid's per-level constants, not its taps
     ([B, h, w, levels, 2r+2] int64, recomputed in the backward pass; 113 MB over 12 iterations at paper size)."""

@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import copy
 import warnings
 import weakref
 
 import pytest
 import torch
 import torch.nn.functional as F
-from torch import nn
 
-from romnistereo.model import RomniStereo, clbatchnorm
+from romnistereo.model import RomniStereo
 from romnistereo.model.recompute import CheapRecompute, cheap
 from test_model_fast import grids_with_edge_cases
 
@@ -99,36 +97,11 @@ def test_scope_is_plain_outside_grad_mode() -> None:
     assert cheap(None, torch.exp, torch.zeros(2)).tolist() == [1.0, 1.0]
 
 
-def test_fused_batch_norm_relu_matches_batchnorm2d_then_relu() -> None:
-    """The channels-last BatchNorm with its ReLU fused (the mask recomputed in the backward pass), under a scope
-    that recomputes its output for the next conv: nn.BatchNorm2d + ReLU's values, gradients and statistics."""
-    torch.manual_seed(0)
-    reference = nn.BatchNorm2d(4)
-    with torch.no_grad():
-        reference.weight.uniform_(0.5, 1.5)
-        reference.bias.normal_()
-    ours = copy.deepcopy(reference)
-    w = torch.randn(3, 4, 3, 3, requires_grad=True)
-    x = torch.randn(2, 4, 9, 13).contiguous(memory_format=torch.channels_last).requires_grad_()
-    expected = F.conv2d(F.relu(reference(x)), w, padding=1)
-    with CheapRecompute() as rc:
-        a = clbatchnorm.batch_norm(x, ours, relu=True, rc=rc)
-        got = F.conv2d(a, w, padding=1)
-    assert a.is_contiguous(memory_format=torch.channels_last)
-    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
-    g = torch.randn_like(got)
-    for a_, e in zip(torch.autograd.grad(got, [x, w, ours.weight, ours.bias], g),
-                     torch.autograd.grad(expected, [x, w, reference.weight, reference.bias], g)):
-        torch.testing.assert_close(a_, e, rtol=1e-4, atol=1e-4)
-    for name in ("running_mean", "running_var", "num_batches_tracked"):
-        torch.testing.assert_close(getattr(ours, name), getattr(reference, name))
-
-
 @pytest.mark.parametrize(("size", "precision"), [("small", "fp32"), ("fast-path", "fp32"), ("small", "bf16")])
 def test_model_recompute_gives_the_same_training_step(size: str, precision: str) -> None:
-    """RomniStereo with and without cheap recomputation (extractor and update block): the same predictions,
-    gradients (bit for bit) and BatchNorm statistics; at "fast-path" size the update block's Winograd convs take
-    part, and in bf16 mode the recomputation runs under autocast as the forward pass did."""
+    """RomniStereo with and without cheap recomputation (the extractor, the update block's cheap parts): the same
+    predictions, gradients (bit for bit) and BatchNorm statistics; at "fast-path" size the update block's Winograd
+    convs take part, and in bf16 mode the recomputation runs under autocast as the forward pass did."""
     torch.manual_seed(0)
     kwargs = dict(base_channel=4, num_invdepth=16, iters=2, precision=precision)
     a = RomniStereo(**kwargs, recompute_cheap=False)
@@ -150,6 +123,26 @@ def test_model_recompute_gives_the_same_training_step(size: str, precision: str)
         assert torch.equal(qb.grad, qa.grad), name
     for (name, ba), bb in zip(a.named_buffers(), b.buffers()):
         torch.testing.assert_close(bb, ba, msg=name)
+
+
+def test_model_recompute_keeps_no_extractor_activation() -> None:
+    """With ``recompute_cheap`` the training forward pass keeps none of the extractor's feature maps of the four
+    cameras (the extractor runs again in the backward pass); without it, every layer's are kept."""
+    torch.manual_seed(0)
+    imgs, grids = torch.randn(1, 4, 1, 32, 40), grids_with_edge_cases()
+    kept = {}
+    for cheap_mode in (False, True):
+        model = RomniStereo(base_channel=4, num_invdepth=16, iters=1, recompute_cheap=cheap_mode)
+        shapes = []
+
+        def pack(t: torch.Tensor, shapes: list = shapes) -> torch.Tensor:
+            shapes.append(tuple(t.shape))
+            return t
+
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            model(imgs, grids)
+        kept[cheap_mode] = sum(s == (4, 4, 16, 20) for s in shapes)  # [cameras, C, H/2, W/2]
+    assert kept[False] >= 16 and kept[True] == 0
 
 
 def test_recomputation_runs_under_the_forward_autocast_state() -> None:

@@ -13,12 +13,9 @@ not as E[x^2] - mean^2.
 
 from __future__ import annotations
 
-import contextlib
-
 import torch
 from torch import Tensor, nn
 
-from romnistereo.model.recompute import CheapRecompute
 
 #: Pixels per row of the tiled view (at most): 16 pixels x 4 channels = 64 floats a row.
 MAX_TILE_PIXELS = 16
@@ -54,7 +51,7 @@ class _TiledBatchNorm(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor, eps: float,  # noqa: ANN001
-                relu: bool) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+                relu: bool) -> tuple[Tensor, Tensor, Tensor]:
         n, c, h, w = x.shape
         pixels = n * h * w
         k = _tile_pixels(pixels)
@@ -73,8 +70,8 @@ class _TiledBatchNorm(torch.autograd.Function):
         out = _normalise(x, scale, shift, k, relu)
         ctx.save_for_backward(x, weight, mean, invstd, out if relu else None)
         ctx.k = k
-        ctx.mark_non_differentiable(mean, var, scale, shift)
-        return out, mean, var, scale, shift
+        ctx.mark_non_differentiable(mean, var)
+        return out, mean, var
 
     @staticmethod
     def backward(ctx, grad: Tensor, *_stat_grads: Tensor):  # noqa: ANN001, ANN205
@@ -96,20 +93,16 @@ class _TiledBatchNorm(torch.autograd.Function):
         return dx.view(n, h, w, c).permute(0, 3, 1, 2), g_weight, sum_g, None, None
 
 
-def batch_norm(x: Tensor, bn: nn.BatchNorm2d, relu: bool = False, rc: CheapRecompute | None = None) -> Tensor:
+def batch_norm(x: Tensor, bn: nn.BatchNorm2d, relu: bool = False) -> Tensor:
     """``bn(x)`` (then, with ``relu``, a ReLU) in training mode for a channels-last ``x`` [N, C, H, W] (see
     :func:`supports`): the normalised output (channels-last), and ``bn``'s running statistics updated as
-    ``nn.BatchNorm2d`` does. With an active ``rc``, every saving of the output in its scope (by the ReLU's
-    backward and by later layers) is a recomputation from ``x`` and the batch statistics instead."""
+    ``nn.BatchNorm2d`` does."""
     if bn.num_batches_tracked is not None:
         bn.num_batches_tracked.add_(1)
     factor = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
-    with rc.collect() if rc is not None and rc.active else contextlib.nullcontext([]) as saved:
-        out, mean, var, scale, shift = _TiledBatchNorm.apply(x, bn.weight, bn.bias, bn.eps, relu)
+    out, mean, var = _TiledBatchNorm.apply(x, bn.weight, bn.bias, bn.eps, relu)
     pixels = x.numel() // x.shape[1]
     with torch.no_grad():
         bn.running_mean.mul_(1 - factor).add_(mean, alpha=factor)
         bn.running_var.mul_(1 - factor).add_(var * (pixels / max(pixels - 1, 1)), alpha=factor)
-    if rc is not None:
-        rc.recompute_as(out, _normalise, x, scale, shift, _tile_pixels(pixels), relu, saved=saved)
     return out

@@ -11,7 +11,6 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from romnistereo.model import clbatchnorm, fastconv
-from romnistereo.model.recompute import CheapRecompute
 
 
 class ConvBNReLU(nn.Module):
@@ -37,10 +36,8 @@ class ConvBNReLU(nn.Module):
         self.bn = nn.BatchNorm2d(out_channels) if bn else None
         self.use_relu = relu
 
-    def forward(self, x: Tensor, residual: Tensor | None = None, rc: CheapRecompute | None = None) -> Tensor:
-        """x: [B, Cin, H, W] -> [B, Cout, H', W']; ``residual`` (if given) has the output's shape. With ``rc``
-        (training), a BatchNorm + ReLU output without residual is recomputed from the BatchNorm's input where a
-        later layer of the scope keeps it (channels-last maps, see :mod:`romnistereo.model.clbatchnorm`).
+    def forward(self, x: Tensor, residual: Tensor | None = None) -> Tensor:
+        """x: [B, Cin, H, W] -> [B, Cout, H', W']; ``residual`` (if given) has the output's shape.
 
         With the BatchNorm in eval mode (inference, or frozen BN) it is folded into the conv's weight and bias,
         which saves a pass over the feature map (same values up to rounding; gradients still reach every
@@ -51,7 +48,7 @@ class ConvBNReLU(nn.Module):
             x = self._conv(x, conv.weight, conv.bias)
             tiled = clbatchnorm.supports(x, bn)
             if tiled and residual is None and self.use_relu:
-                return clbatchnorm.batch_norm(x, bn, relu=True, rc=rc)
+                return clbatchnorm.batch_norm(x, bn, relu=True)
             x = clbatchnorm.batch_norm(x, bn) if tiled else bn(x)
             if residual is not None:
                 x = x + residual
@@ -118,10 +115,8 @@ class UnaryExtractor(nn.Module):
         layers.append(ConvBNReLU(c, c, 3, 1, 1, bn=False, relu=False))
         self.layers = nn.ModuleList(layers)
 
-    def forward(self, images: Tensor, recompute_cheap: bool = False) -> Tensor:
+    def forward(self, images: Tensor) -> Tensor:
         """images: [N, Cin, H, W] (N = batch x cameras; any intensity scale the data pipeline chose).
-        recompute_cheap: in training, keep no copy of the activations that are cheap to recompute (the residual
-        pairs' inner BatchNorm + ReLU outputs; :mod:`romnistereo.model.recompute`).
 
         Returns fisheye feature maps [N, C, Hf, Wf] with Hf = ceil(H/2) (ceil(H/4) with downsample_twice).
         """
@@ -137,9 +132,8 @@ class UnaryExtractor(nn.Module):
             # Few channels (no Winograd): oneDNN's channels-last kernels, whose backward is ~1.5x faster there
             # (4 -> 4 3x3 at 4 x 384x400, in a training step: 24 vs 39 ms), with clbatchnorm's BatchNorm.
             x = x.contiguous(memory_format=torch.channels_last)
-        with CheapRecompute(recompute_cheap) as rc:
-            for i in range(1, 17, 2):
-                x = self.layers[i + 1](self.layers[i](x, rc=rc), residual=x)
+        for i in range(1, 17, 2):
+            x = self.layers[i + 1](self.layers[i](x), residual=x)
         return self.layers[17](x)
 
     def _forward_cpu_inference(self, images: Tensor) -> Tensor:

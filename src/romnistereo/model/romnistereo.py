@@ -91,11 +91,12 @@ class RomniStereo(nn.Module):
             (``torch.utils.checkpoint``; the BatchNorm statistics are still updated once a step): at paper size,
             C = 4, peak memory 3.3 -> 2.0 GB (official: 3.7) for ~30 % more time per step (BENCHMARKS.md).
         recompute_cheap: in training, keep no copy of the activations that are cheap to recompute, and recompute
-            them in the backward pass (:mod:`romnistereo.model.recompute`): the update block's input
-            concatenation, the hidden layers of its residual and mask heads and of its motion encoder's first
-            convs (8 -> 128 3x3, 36 -> 64 1x1, 1 -> 64 7x7), and the extractor's inner BatchNorm + ReLU outputs.
-            The gradients are bit for bit the same; at paper size, C = 4, peak memory 0.80x -> 0.61-0.65x the
-            official code's for ~3-5 % more time per step (BENCHMARKS.md). Ignored under ``checkpoint_updates``,
+            them in the backward pass: the update block's input concatenation, the hidden layers of its residual
+            and mask heads and of its motion encoder's first convs (8 -> 128 3x3, 36 -> 64 1x1, 1 -> 64 7x7;
+            :mod:`romnistereo.model.recompute`), and the whole extractor (``torch.utils.checkpoint``; the
+            BatchNorm statistics are still updated once a step). The gradients are bit for bit the same; at paper
+            size, C = 4, peak memory 0.79x -> 0.50-0.52x the official code's at the same time per step
+            (BENCHMARKS.md). Ignored under ``checkpoint_updates``,
             which recomputes everything.
 
     Implementation notes (see BENCHMARKS.md for the measurements): for volume generators with a channels-last
@@ -218,12 +219,14 @@ class RomniStereo(nn.Module):
         # checkpoint_updates recomputes everything (its own saved-tensor hooks); otherwise recompute_cheap may apply.
         checkpointing = self.checkpoint_updates and torch.is_grad_enabled() and self.training
         recompute_cheap = self.recompute_cheap and not checkpointing
-        if checkpointing:
+        if checkpointing or (recompute_cheap and torch.is_grad_enabled() and self.training):
+            # The extractor's activations (16 maps of 4 cameras at half resolution) for one more extractor forward
+            # pass in the backward pass: paper size, C = 4, ~380 MB less peak memory at the same step time.
             feats = torch.utils.checkpoint.checkpoint(self._encode_recomputable(amp), imgs.flatten(0, 1),
                                                       use_reentrant=False)
         else:
             with amp():
-                feats = self.encoder(imgs.flatten(0, 1), recompute_cheap=recompute_cheap)
+                feats = self.encoder(imgs.flatten(0, 1))
         feats = feats.float()
         fused = self.volume_gen.supports_fused and min(feats.shape[-2:]) >= 2
         if fused:
