@@ -21,9 +21,9 @@ from romnistereo.training.module import NonFiniteLossError, RomniStereoModule
 from conftest import CONF, TINY_EQUI, TINY_N, compose_tiny_train as compose_train
 
 
-def tiny_module(iters: int = 2) -> RomniStereoModule:
+def tiny_module(iters: int = 2, overrides: tuple[str, ...] = ()) -> RomniStereoModule:
     with initialize_config_dir(str(CONF), version_base="1.3"):
-        cfg = compose("train", overrides=[f"data.num_invdepth={TINY_N}", f"model.iters={iters}"])
+        cfg = compose("train", overrides=[f"data.num_invdepth={TINY_N}", f"model.iters={iters}", *overrides])
     return RomniStereoModule(net=cfg.model, lr=2e-3, train_iters=iters, eval_iters=iters)
 
 
@@ -45,6 +45,29 @@ def test_a_few_steps_lower_the_loss(tiny_dataset: Callable[..., Path]) -> None:
         opt.step()
         losses.append(float(loss))
     assert losses[-1] < 0.7 * losses[0], losses
+
+
+@pytest.mark.parametrize("mode", ["model.recompute_cheap=true", "model.checkpoint_updates=true"])
+def test_memory_modes_give_the_default_training_step(tiny_dataset: Callable[..., Path], mode: str) -> None:
+    """Through the LightningModule at batch size 2 (8 fisheye images in the extractor), the recomputing modes give
+    the default mode's loss, gradients and BatchNorm statistics, bit for bit."""
+    root = tiny_dataset().parent
+    dm = OmniMVSDataModule(root, ["tiny"], ["tiny"], equirect_size=TINY_EQUI, num_invdepth=TINY_N, augment=False,
+                           num_workers=0, batch_size=2)
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    torch.manual_seed(0)
+    default = tiny_module()
+    other = tiny_module(overrides=(mode,))
+    other.load_state_dict(default.state_dict())
+    for module in (default, other):
+        module.set_sweep_grids(dm.sweep_grids())
+        module.train()
+        module.training_step(batch, 0).backward()
+    for (name, a), b in zip(default.named_parameters(), other.parameters()):
+        assert torch.equal(a.grad, b.grad), name
+    for (name, a), b in zip(default.named_buffers(), other.buffers()):
+        assert torch.equal(a, b), name
 
 
 def test_nonfinite_loss_names_step_and_frames(tiny_dataset: Callable[..., Path]) -> None:
