@@ -530,3 +530,29 @@ def test_bench_case_names_select_precision_and_memory_mode(tmp_path: Path) -> No
                      "lowmem": (False, True)}
     with pytest.raises(ValueError, match="memory mode"):
         load_ours(str(weights), "fp32", "tiny")
+
+
+def test_stage_timer_times_a_training_steps_kernels_and_restores_them() -> None:
+    """``romni-bench --stages`` on a training step: the forward stages and, by wall clock, the Winograd kernels of
+    both passes, the 1x1 convs' backward and the volume pass's backward; afterwards every wrapped function is the
+    original again (the autograd functions' backward stays a staticmethod)."""
+    from romnistereo.apps.bench import StageTimer, instrument_ours
+    from romnistereo.model import generators
+
+    torch.manual_seed(0)
+    model = RomniStereo(base_channel=4, num_invdepth=16, iters=2)
+    imgs, grids = torch.randn(1, 4, 1, 64, 80), grids_with_edge_cases(h=32, w=64, n=8)
+    originals = (fastconv._nnpack, vars(generators._OppositeVolumes)["backward"])
+    timer = StageTimer()
+    instrument_ours(timer, model)
+    try:
+        loss = sum(p.square().mean() for p in model(imgs, grids))
+        loss.backward()
+    finally:
+        timer.restore()
+    seconds = timer.seconds
+    for label in ("encoder", "update", "kernel.nnpack", "kernel.winograd_weight_grad", "kernel.pointwise_backward",
+                  "backward.volumes"):
+        assert seconds.get(label, 0) > 0, label
+    assert (fastconv._nnpack, vars(generators._OppositeVolumes)["backward"]) == originals
+    assert isinstance(vars(generators._OppositeVolumes)["backward"], staticmethod)

@@ -236,21 +236,26 @@ class StageTimer:
 
     def attr(self, obj: Any, name: str, label: str) -> None:
         had = name in vars(obj)
-        old = getattr(obj, name)
-        setattr(obj, name, self._wrap(old, label))
-        self._undo.append((obj, name, old, had))
+        raw = vars(obj)[name] if had else None  # as stored (a staticmethod stays one)
+        wrapped = self._wrap(getattr(obj, name), label)
+        setattr(obj, name, staticmethod(wrapped) if isinstance(raw, staticmethod) else wrapped)
+        self._undo.append((obj, name, raw, had))
 
     def restore(self) -> None:
-        for obj, name, old, had in reversed(self._undo):
+        for obj, name, raw, had in reversed(self._undo):
             if had:
-                setattr(obj, name, old)
+                setattr(obj, name, raw)
             else:
                 delattr(obj, name)
         self._undo.clear()
 
 
 def instrument_ours(t: StageTimer, model: Any) -> None:
+    """Our stages; and, prefixed ``kernel.`` / ``backward.`` (they overlap the stages and each other), the Winograd
+    kernels of both passes and the fused volume pass's backward: a training step's time by wall clock, which
+    ``torch.profiler`` overstates for code of many small ops."""
     import romnistereo.model.romnistereo as romni
+    from romnistereo.model import fastconv, generators
     from romnistereo.model.corr import CorrPyramid
 
     t.attr(model.encoder, "forward", "encoder")
@@ -266,6 +271,10 @@ def instrument_ours(t: StageTimer, model: Any) -> None:
     t.attr(model.update_block.depth_head, "forward", "update.heads")
     t.attr(model.update_block.mask, "forward", "update.heads")
     t.attr(romni, "convex_upsample", "upsample")
+    t.attr(fastconv, "_nnpack", "kernel.nnpack")  # forward convs and input gradients
+    t.attr(fastconv, "winograd_weight_grad", "kernel.winograd_weight_grad")
+    t.attr(fastconv._PointwiseConv, "backward", "kernel.pointwise_backward")
+    t.attr(generators._OppositeVolumes, "backward", "backward.volumes")
 
 
 def instrument_official(t: StageTimer, net: Any) -> None:
