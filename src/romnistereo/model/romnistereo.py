@@ -95,9 +95,8 @@ class RomniStereo(nn.Module):
             and mask heads and of its motion encoder's first convs (8 -> 128 3x3, 36 -> 64 1x1, 1 -> 64 7x7;
             :mod:`romnistereo.model.recompute`), and the whole extractor (``torch.utils.checkpoint``; the
             BatchNorm statistics are still updated once a step). The gradients are bit for bit the same; at paper
-            size, C = 4, peak memory 0.79x -> 0.50-0.52x the official code's at the same time per step
-            (BENCHMARKS.md). Ignored under ``checkpoint_updates``,
-            which recomputes everything.
+            size, C = 4, peak memory 0.78x -> 0.50x the official code's for ~4 % more time per step
+            (BENCHMARKS.md). Ignored under ``checkpoint_updates``, which recomputes everything.
 
     Implementation notes (see BENCHMARKS.md for the measurements): for volume generators with a channels-last
     form (all three built-in ones) the sweep is a precomputed bilinear gather (:class:`SweepTable`, cached per
@@ -221,7 +220,8 @@ class RomniStereo(nn.Module):
         recompute_cheap = self.recompute_cheap and not checkpointing
         if checkpointing or (recompute_cheap and torch.is_grad_enabled() and self.training):
             # The extractor's activations (16 maps of 4 cameras at half resolution) for one more extractor forward
-            # pass in the backward pass: paper size, C = 4, ~380 MB less peak memory at the same step time.
+            # pass in the backward pass: paper size, C = 4, ~380 MB less peak memory for no measurable time against
+            # recomputing only its BatchNorm + ReLU outputs (BENCHMARKS.md, session 8).
             feats = torch.utils.checkpoint.checkpoint(self._encode_recomputable(amp), imgs.flatten(0, 1),
                                                       use_reentrant=False)
         else:
