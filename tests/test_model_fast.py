@@ -68,15 +68,16 @@ def test_fused_volumes_equal_the_classic_path(generator: str) -> None:
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("checkpoint_updates", [False, True])
+@pytest.mark.parametrize("mode", ["default", "checkpoint_updates", "recompute_cheap"])
 @pytest.mark.parametrize("generator", sorted(GENERATORS))
-def test_training_with_a_frozen_extractor(generator: str, checkpoint_updates: bool) -> None:
+def test_training_with_a_frozen_extractor(generator: str, mode: str) -> None:
     """A frozen extractor (features that need no gradient) still trains the volume generator and the update block:
     the fused volume pass takes its training form whenever the generator has parameters to learn (also when the
-    low-memory mode recomputes it)."""
+    low-memory mode recomputes it, and when the cheap mode checkpoints the extractor)."""
     torch.manual_seed(0)
     model = RomniStereo(base_channel=3, num_invdepth=16, iters=2, volume_generator=GENERATORS[generator],
-                        checkpoint_updates=checkpoint_updates).train()
+                        checkpoint_updates=mode == "checkpoint_updates",
+                        recompute_cheap=mode == "recompute_cheap").train()
     model.encoder.requires_grad_(False)
     preds = model(torch.randn(1, 4, 1, 32, 40), grids_with_edge_cases())
     sum(p.mean() for p in preds).backward()
