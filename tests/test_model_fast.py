@@ -139,18 +139,23 @@ def test_gather_tables_are_padded_to_the_fast_widths(width: int, padded: int) ->
     assert torch.equal(out[:, :width], table) and not out[:, width:].any()
 
 
-def _graph_has(t: torch.Tensor, node: str) -> bool:
-    """Whether a node named ``node`` is in ``t``'s autograd graph."""
-    todo, seen = [t.grad_fn], set()
+def graph_nodes(t: torch.Tensor, node: str) -> list:
+    """The nodes named ``node`` in ``t``'s autograd graph (each once)."""
+    todo, seen, found = [t.grad_fn], set(), []
     while todo:
         fn = todo.pop()
         if fn is None or fn in seen:
             continue
-        if type(fn).__name__ == node:
-            return True
         seen.add(fn)
+        if type(fn).__name__ == node:
+            found.append(fn)
         todo += [f for f, _ in fn.next_functions]
-    return False
+    return found
+
+
+def _graph_has(t: torch.Tensor, node: str) -> bool:
+    """Whether a node named ``node`` is in ``t``'s autograd graph."""
+    return bool(graph_nodes(t, node))
 
 
 @pytest.mark.parametrize("grid_embedding", [True, False])

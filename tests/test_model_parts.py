@@ -9,6 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 from conftest import GENERATORS
+from test_model_fast import graph_nodes
 from torch import nn
 
 from romnistereo.model import (
@@ -295,14 +296,7 @@ def test_corr_lookup_keeps_only_the_estimate_for_its_backward_pass() -> None:
     corr = torch.randn(1, h, w, n, requires_grad=True)
     index = torch.rand(1, 1, h, w) * n
     out = CorrPyramid.from_correlation(corr, num_levels=levels, radius=radius)(index)
-    todo, reads = [out.grad_fn], []
-    while todo:
-        node = todo.pop()
-        if node is None:
-            continue
-        if type(node).__name__ == "_ReadBackward":
-            reads.append(node)
-        todo += [f for f, _ in node.next_functions]
+    reads = graph_nodes(out, "_ReadBackward")
     assert len(reads) == 1
     kept = [t for t in _leaves(reads[0].args) if isinstance(t, torch.Tensor)]
     assert max(t.numel() for t in kept) == h * w

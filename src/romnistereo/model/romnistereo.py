@@ -216,12 +216,13 @@ class RomniStereo(nn.Module):
         amp = self._autocast_factory(device)
 
         # checkpoint_updates recomputes everything (its own saved-tensor hooks); otherwise recompute_cheap may apply.
-        checkpointing = self.checkpoint_updates and torch.is_grad_enabled() and self.training
+        training = torch.is_grad_enabled() and self.training
+        checkpointing = self.checkpoint_updates and training
         recompute_cheap = self.recompute_cheap and not checkpointing
-        if checkpointing or (recompute_cheap and torch.is_grad_enabled() and self.training):
-            # The extractor's activations (16 maps of 4 cameras at half resolution) for one more extractor forward
-            # pass in the backward pass: paper size, C = 4, ~380 MB less peak memory for no measurable time against
-            # recomputing only its BatchNorm + ReLU outputs (BENCHMARKS.md, session 8).
+        if training and (self.checkpoint_updates or self.recompute_cheap):
+            # Both modes recompute the extractor: its activations (16 maps of 4 cameras at half resolution) for one
+            # more extractor forward pass in the backward pass; paper size, C = 4, ~380 MB less peak memory for no
+            # measurable time against recomputing only its BatchNorm + ReLU outputs (BENCHMARKS.md, session 8).
             feats = torch.utils.checkpoint.checkpoint(self._encode_recomputable(amp), imgs.flatten(0, 1),
                                                       use_reentrant=False)
         else:
