@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from conftest import GENERATORS
 
-from romnistereo.model import CorrPyramid, RomniStereo, fastconv
+from romnistereo.model import CorrPyramid, RomniStereo, fastconv, native
 from romnistereo.model.context import sample_depth_linear
 from romnistereo.model.generators import OppositeAdaptive
 from romnistereo.model.gradbank import GradientBank
@@ -364,13 +364,17 @@ def test_strided_single_input_convs_match_torch(k: int, stride: int, size: tuple
         assert torch.equal(fastconv.conv2d(x, w, b, k // 2, stride), F.conv2d(x, w, b, stride, k // 2))
 
 
+@pytest.mark.parametrize("transforms", ["native", "torch"])
 @pytest.mark.parametrize("pad", [(1, 1), (1, 0), (0, 2)])
 @pytest.mark.parametrize("tile_rows", [1, 2, 4])
-def test_winograd_weight_gradient_matches_the_direct_one(pad: tuple[int, int], tile_rows: int,
+def test_winograd_weight_gradient_matches_the_direct_one(pad: tuple[int, int], tile_rows: int, transforms: str,
                                                          monkeypatch: pytest.MonkeyPatch) -> None:
     """Batch 2, sizes that are no multiple of the 6x6 tiles, asymmetric padding, the 3 tile rows in chunks of 1, 2
-    (the last one ragged) and 4: against a float64 reference."""
+    (the last one ragged) and 4, the tile transforms in C and in torch ops: against a float64 reference."""
     monkeypatch.setattr(fastconv, "WINOGRAD_WGRAD_TILE_ROWS", tile_rows)
+    monkeypatch.setitem(native.build._state, "enabled", transforms == "native")
+    if transforms == "native" and native.winograd_kernels() is None:
+        pytest.skip("the C kernels do not build here (no C compiler)")
     torch.manual_seed(0)
     x = torch.randn(2, 48, 13, 29)
     ho, wo = 13 + 2 * pad[0] - 2, 29 + 2 * pad[1] - 2

@@ -15,7 +15,8 @@ can: CPU, float32, no autocast to a lower precision, at least :data:`MIN_PIXELS`
 is switched off for the process with a warning), is ``F.conv2d``. Gradients: the input gradient is again a
 Winograd conv (of the output gradient with the flipped, transposed kernel); the weight gradient of a conv with
 at least :data:`WINOGRAD_WGRAD_MIN_CHANNELS` inputs and outputs is a Winograd F(3x3, 6x6) product
-(:func:`winograd_weight_grad`, 1.4-1.9x faster than oneDNN's there), other weight gradients and the bias gradient
+(:func:`winograd_weight_grad`, 1.4-1.9x faster than oneDNN's there; its tile transforms are C kernels, see
+:mod:`romnistereo.model.native`, ``ROMNI_NATIVE=0`` for torch ops), other weight gradients and the bias gradient
 come from PyTorch's ``convolution_backward``. The backward of a 1x1 conv is two matrix products
 (:class:`_PointwiseConv`); a conv of one input channel (any stride) gets an im2col weight gradient.
 """
@@ -30,6 +31,8 @@ import warnings
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
+from romnistereo.model import native
 
 _state = {"enabled": os.environ.get("ROMNI_FAST_CONV", "1").lower() not in ("0", "false", "off", "no"),
           "ready": None}
@@ -147,13 +150,55 @@ def winograd_weight_grad(x: Tensor, grad: Tensor, padding: tuple[int, int]) -> T
     Differentiating the F(6x6, 3x3) Winograd conv gives dW = G^T [sum over 6x6 tiles of (A dY A^T) * (B^T X B)] G
     (X: the 8x8 input tile under a 6x6 output tile): the tile transforms are separable products, the sum over
     tiles is a batched product per transform point (64 GEMMs [O, tiles] x [tiles, I], accumulated over chunks of
-    :data:`WINOGRAD_WGRAD_TILE_ROWS` tile rows): ~5x fewer multiplications than the direct sum. Rounding: relative
-    error ~1e-5 of the gradient's scale (fp32)."""
+    :data:`WINOGRAD_WGRAD_TILE_ROWS` tile rows): ~5x fewer multiplications than the direct sum. The transforms are
+    the C kernels of :mod:`romnistereo.model.native` where they load (float32 CPU), else torch ops. Rounding:
+    relative error ~1e-5 of the gradient's scale (fp32)."""
+    o, i = grad.shape[1], x.shape[1]
+    a, bt, kg = _winograd_transforms(x.dtype, x.device)
+    m = x.new_zeros(64, o, i)
+    kernels = native.winograd_kernels() if x.device.type == "cpu" and x.dtype == torch.float32 else None
+    if kernels is not None and grad.dtype == torch.float32:
+        _tile_products_native(kernels, x.contiguous(), grad.contiguous(), padding, m)
+    else:
+        _tile_products_torch(x, grad, padding, a, bt, m)
+    return torch.mm(kg, m.view(64, o * i)).view(3, 3, o, i).permute(2, 3, 0, 1).contiguous()
+
+
+def _tile_products_native(kernels: native.WinogradKernels, x: Tensor, grad: Tensor, padding: tuple[int, int],
+                          m: Tensor) -> None:
+    """Adds sum over tiles of (A dY A^T) * (B^T X B) into m [64, O, I], the transforms by the C kernels; x, grad
+    contiguous float32 CPU. The channels of each chunk are split over torch's intra-op thread count."""
     b, i, h, w = x.shape
     o, ho, wo = grad.shape[1:]
     ph, pw = padding
     ty, tx = -(-ho // 6), -(-wo // 6)
-    a, bt, kg = _winograd_transforms(x.dtype, x.device)
+    rows_max = min(WINOGRAD_WGRAD_TILE_ROWS, ty)
+    ubuf = x.new_empty(64 * o * b * rows_max * tx)
+    vbuf = x.new_empty(64 * i * b * rows_max * tx)
+    workers = max(1, min(torch.get_num_threads(), i, o))
+    for y0 in range(0, ty, WINOGRAD_WGRAD_TILE_ROWS):
+        rows = min(WINOGRAD_WGRAD_TILE_ROWS, ty - y0)
+        tiles = b * rows * tx
+        u, v = ubuf[: 64 * o * tiles].view(64, o, tiles), vbuf[: 64 * i * tiles].view(64, i, tiles)
+
+        def part(k: int, y0: int = y0, rows: int = rows, u: Tensor = u, v: Tensor = v) -> int:
+            return kernels.input_tiles(x.data_ptr(), b, i, h, w, ph, pw, y0, rows, tx, i * k // workers,
+                                       i * (k + 1) // workers, v.data_ptr()) | kernels.grad_tiles(
+                grad.data_ptr(), b, o, ho, wo, y0, rows, tx, o * k // workers, o * (k + 1) // workers, u.data_ptr())
+
+        failed = part(0) if workers == 1 else any(native.thread_pool(workers).map(part, range(workers)))
+        if failed:
+            raise MemoryError("the Winograd tile kernel could not allocate its scratch buffer")
+        m.baddbmm_(u, v.transpose(1, 2))
+
+
+def _tile_products_torch(x: Tensor, grad: Tensor, padding: tuple[int, int], a: Tensor, bt: Tensor,
+                         m: Tensor) -> None:
+    """:func:`_tile_products_native` in torch ops (any device and dtype)."""
+    b, i, h, w = x.shape
+    o, ho, wo = grad.shape[1:]
+    ph, pw = padding
+    ty, tx = -(-ho // 6), -(-wo // 6)
     # The tiles are read from two slabs holding one chunk's rows each: the output gradient's, zero past its edges,
     # and the input's with the conv's padding. Padded copies of the whole maps (14 MB each at 128 channels and
     # 80x320) were fresh memory on every call: zero-filling them took ~0.4 s of a paper-size training step, most
@@ -162,7 +207,6 @@ def winograd_weight_grad(x: Tensor, grad: Tensor, padding: tuple[int, int]) -> T
     gs = grad.new_zeros(b, o, 6 * rows_max, 6 * tx)
     xs = x.new_zeros(b, i, 6 * rows_max + 2, 6 * tx + 2)
     sg, sx = gs.stride(), xs.stride()
-    m = x.new_zeros(64, o, i)
     for y0 in range(0, ty, WINOGRAD_WGRAD_TILE_ROWS):
         rows = min(WINOGRAD_WGRAD_TILE_ROWS, ty - y0)
         tiles = b * rows * tx
@@ -175,7 +219,6 @@ def winograd_weight_grad(x: Tensor, grad: Tensor, padding: tuple[int, int]) -> T
         cols = xs.as_strided((i, 8, 8, b, rows, tx), (sx[1], sx[2], sx[3], sx[0], 6 * sx[2], 6 * sx[3]))
         v = _transform_tiles(bt, cols.reshape(i, 8, 8, tiles).contiguous())
         m.baddbmm_(u.permute(1, 0, 2), v.permute(1, 2, 0))  # [64, O, I]
-    return torch.mm(kg, m.view(64, o * i)).view(3, 3, o, i).permute(2, 3, 0, 1).contiguous()
 
 
 def _fast_allowed(x: Tensor, weight: Tensor) -> bool:

@@ -1,0 +1,142 @@
+"""Builds and loads the package's C kernels (``model/native/*.c``) with the system C compiler.
+
+Why plain C through ctypes: the kernels need only float pointers, so they build in a fraction of a second with
+``cc`` (a torch C++ extension compiles torch's headers for minutes and needs ninja), and a ctypes call releases
+the GIL, so that a few Python threads split the channels between the cores.
+
+The library is built on first use into ``<cache>/native/`` (:func:`romnistereo.geometry.sweep.default_cache_dir`),
+named by a digest of the source, the flags and the compiler's version, written to a temporary name and renamed into
+place (DDP ranks starting together may build at once; none sees a partial file). Instruction-set flags follow
+torch's CPU capability, and the capability is in the name, so nodes of different CPU types sharing one home
+directory never load each other's build. Without a compiler, or where the build or load fails, the loader warns once
+and returns ``None``: callers then take their torch path (same results up to rounding). ``ROMNI_NATIVE=0`` (or
+:func:`set_native`) switches the kernels off.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from romnistereo.geometry.sweep import default_cache_dir
+
+SOURCE_DIR = Path(__file__).resolve().parent
+_OFF = ("0", "false", "off", "no")
+_state = {"enabled": os.environ.get("ROMNI_NATIVE", "1").lower() not in _OFF}
+_lock = threading.Lock()
+
+
+class NativeBuildError(RuntimeError):
+    """The C compiler is missing or failed on one of the package's kernels."""
+
+
+def set_native(enabled: bool) -> None:
+    """Switch the C kernels on or off for this process (on by default; ``ROMNI_NATIVE=0`` starts them off)."""
+    _state["enabled"] = bool(enabled)
+
+
+def native_enabled() -> bool:
+    """Whether callers may use the C kernels (they still fall back where the build is impossible)."""
+    return bool(_state["enabled"])
+
+
+def compiler_flags() -> list[str]:
+    """Optimisation and instruction-set flags for this machine (AVX2 + FMA where torch runs its AVX2 kernels)."""
+    flags = ["-O3", "-std=c99", "-fPIC", "-shared", "-fno-strict-aliasing"]
+    capability = torch.backends.cpu.get_cpu_capability()
+    if platform.machine().lower() in ("x86_64", "amd64") and capability in ("AVX2", "AVX512"):
+        flags += ["-mavx2", "-mfma"]
+    return flags
+
+
+def build_library(name: str, cache_dir: str | Path | None = None, compiler: str | None = None) -> Path:
+    """``SOURCE_DIR/<name>.c`` compiled into a shared library under ``cache_dir/native`` (reused when it exists);
+    returns its path. ``compiler``: default ``$CC``, else ``cc``. Raises :class:`NativeBuildError`."""
+    source = SOURCE_DIR / f"{name}.c"
+    cc = compiler or os.environ.get("CC") or "cc"
+    exe = shutil.which(cc)
+    if exe is None:
+        raise NativeBuildError(f"no C compiler {cc!r} on PATH to build {source.name}: install gcc or clang, or set "
+                               "CC to one; ROMNI_NATIVE=0 silences this")
+    flags = compiler_flags()
+    try:
+        version = subprocess.run([exe, "--version"], capture_output=True, text=True, timeout=60).stdout
+    except (OSError, subprocess.SubprocessError) as err:
+        raise NativeBuildError(f"C compiler {exe} does not run ({err}); set CC to a working one") from err
+    digest = hashlib.sha256("\0".join([source.read_text(), " ".join(flags), version]).encode()).hexdigest()[:16]
+    capability = torch.backends.cpu.get_cpu_capability().lower()
+    out_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    out_dir = out_dir / "native"
+    target = out_dir / f"{name}-{platform.machine()}-{capability}-{digest}.so"
+    if target.exists():
+        return target
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{name}-", suffix=".so", dir=out_dir)
+    os.close(fd)
+    try:
+        done = subprocess.run([exe, *flags, "-o", tmp, str(source)], capture_output=True, text=True, timeout=300)
+        if done.returncode != 0:
+            raise NativeBuildError(f"{exe} failed on {source} (exit {done.returncode}):\n{done.stderr[-2000:]}")
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return target
+
+
+@dataclass(frozen=True)
+class WinogradKernels:
+    """The F(6x6, 3x3) weight-gradient tile transforms of ``winograd.c`` (see its comments for the layouts)."""
+
+    input_tiles: ctypes._CFuncPtr
+    grad_tiles: ctypes._CFuncPtr
+
+
+def _load_winograd() -> WinogradKernels:
+    lib = ctypes.CDLL(str(build_library("winograd")))
+    long_, ptr = ctypes.c_long, ctypes.c_void_p
+    kernels = WinogradKernels(lib.romni_winograd_input_tiles, lib.romni_winograd_grad_tiles)
+    kernels.input_tiles.argtypes = [ptr, *[long_] * 11, ptr]
+    kernels.grad_tiles.argtypes = [ptr, *[long_] * 9, ptr]
+    for fn in (kernels.input_tiles, kernels.grad_tiles):
+        fn.restype = ctypes.c_int
+    return kernels
+
+
+_loaded: dict[str, WinogradKernels | None] = {}
+
+
+def winograd_kernels() -> WinogradKernels | None:
+    """The Winograd tile kernels, built and loaded on the first call; ``None`` where switched off or impossible
+    (one warning per process, naming the cause)."""
+    if not _state["enabled"]:
+        return None
+    if "winograd" not in _loaded:
+        with _lock:
+            if "winograd" not in _loaded:
+                try:
+                    _loaded["winograd"] = _load_winograd()
+                except (NativeBuildError, OSError, AttributeError) as err:
+                    warnings.warn(f"romnistereo's C kernels are unavailable, using the slower torch path: {err}",
+                                  RuntimeWarning, stacklevel=2)
+                    _loaded["winograd"] = None
+    return _loaded["winograd"]
+
+
+@functools.lru_cache(maxsize=4)
+def thread_pool(workers: int) -> ThreadPoolExecutor:
+    """A pool of ``workers`` threads for splitting a kernel's channels (ctypes calls release the GIL)."""
+    return ThreadPoolExecutor(max_workers=workers, thread_name_prefix="romni-native")
