@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from romnistereo.model import fastconv, native
+from romnistereo.model.corr import CorrPyramid
 from romnistereo.model.native import build
 
 needs_cc = pytest.mark.skipif(shutil.which(os.environ.get("CC") or "cc") is None, reason="no C compiler")
@@ -116,3 +117,38 @@ def test_winograd_tiles_match_their_definition(pad: tuple[int, int], fresh_loade
         eu, ev = _torch_tiles(x, grad, pad, y0, rows)
         torch.testing.assert_close(u.double(), eu, rtol=1e-5, atol=1e-4)
         torch.testing.assert_close(v.double(), ev, rtol=1e-5, atol=1e-4)
+
+
+@needs_cc
+@pytest.mark.parametrize("shape", [(2, 5, 7, 48), (1, 3, 50, 31), (3, 2, 45, 20)])
+def test_corr_lookup_kernel_matches_the_torch_lookup(shape: tuple[int, int, int, int], fresh_loader: None,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """Values and gradients of the C lookup against the torch gather, with estimates inside, beyond either end,
+    NaN and huge; batch > 1 and pixel ranges split over threads (more pixels than one block of 64)."""
+    assert native.corr_kernels() is not None
+    torch.manual_seed(0)
+    b, h, w, n = shape
+    corr = torch.randn(*shape)
+    index = torch.rand(b, 1, h, w) * (n + 12) - 6
+    index[0, 0, 0, :4] = torch.tensor([float("nan"), 1e30, -1e30, float("inf")])
+    grad = torch.randn(b, 36, h, w)
+    results = []
+    for on in (True, False):
+        monkeypatch.setitem(build._state, "enabled", on)
+        leaf = corr.clone().requires_grad_()
+        pyramid = CorrPyramid.from_correlation(leaf, 4, 4)
+        out = pyramid(index)
+        assert out.shape == (b, 36, h, w) and out.is_contiguous()
+        out.backward(grad)
+        results.append((out.detach(), leaf.grad))
+    (got, got_grad), (exp, exp_grad) = results
+    torch.testing.assert_close(got, exp, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(got_grad, exp_grad, rtol=1e-6, atol=1e-5)
+
+
+def test_corr_lookup_without_kernels_takes_the_torch_path(fresh_loader: None, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(build, "build_library", lambda *a, **k: pytest.fail("built although switched off"))
+    native.set_native(False)
+    pyramid = CorrPyramid.from_correlation(torch.randn(1, 2, 3, 16), 2, 1)
+    assert pyramid._native_kernels(torch.zeros(1, 2, 3)) is None
+    assert pyramid(torch.full((1, 1, 2, 3), 4.0)).shape == (1, 6, 2, 3)

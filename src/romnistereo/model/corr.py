@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from romnistereo.model import native
 from romnistereo.model.gradbank import GradientBank
 
 
@@ -43,6 +44,39 @@ def _lookup_backward(buffer: Tensor, grad: Tensor, pos: Tensor, consts: tuple[Te
     g[..., -1:].zero_()
     g[..., 1:].addcmul_(grad, weight)
     buffer.scatter_add_(-1, taps.flatten(-2), g.flatten(-2))
+
+
+def _lookup_native(flat: Tensor, pos: Tensor, kernels: native.CorrKernels, tables: tuple[Tensor, Tensor],
+                   radius: int) -> Tensor:
+    """:func:`_lookup` by the C kernel, written channel-major: flat [B, h, w, P] contiguous float32, pos [B, h, w]
+    -> [B, L * (2r + 1), h, w]."""
+    b, h, w, p = flat.shape
+    first, size = tables
+    levels = first.numel()
+    out = flat.new_empty(b, levels * (2 * radius + 1), h, w)
+    pos = pos.contiguous()
+
+    def part(k: int, n: int) -> None:
+        kernels.lookup(flat.data_ptr(), pos.data_ptr(), b, h * w, p, levels, first.data_ptr(), size.data_ptr(),
+                       radius, *native.share(b * h * w, k, n), out.data_ptr())
+
+    native.run_parts(part, b * h * w)
+    return out
+
+
+def _lookup_native_backward(buffer: Tensor, grad: Tensor, pos: Tensor, kernels: native.CorrKernels,
+                            tables: tuple[Tensor, Tensor], radius: int) -> None:
+    """:func:`_lookup_backward` by the C kernel: adds the gradient of grad [B, L * (2r + 1), h, w] into buffer
+    [B, h, w, P] (contiguous); every pixel's row is its own, so the threads' pixel ranges never collide."""
+    b, h, w, p = buffer.shape
+    first, size = tables
+    grad, pos = grad.contiguous(), pos.contiguous()
+
+    def part(k: int, n: int) -> None:
+        kernels.lookup_backward(grad.data_ptr(), pos.data_ptr(), b, h * w, p, first.numel(), first.data_ptr(),
+                                size.data_ptr(), radius, *native.share(b * h * w, k, n), buffer.data_ptr())
+
+    native.run_parts(part, b * h * w)
 
 
 class CorrPyramid:
@@ -96,6 +130,7 @@ class CorrPyramid:
         # Training: the 12 lookups' gradients go into one buffer (see romnistereo.model.gradbank).
         self._bank = GradientBank(self.flat)
         self._starts = starts
+        self._tables = (torch.tensor(starts), torch.tensor(self.sizes))  # int64, for the C lookup
         self._constants: dict[tuple[torch.device, torch.dtype], tuple[Tensor, Tensor, Tensor, Tensor]] = {}
 
     def _consts(self, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -128,5 +163,17 @@ class CorrPyramid:
         b, _, h, w = index.shape
         # A NaN estimate (diverged training) reads zeros instead of an out-of-range gather; the loss check names it.
         pos = torch.nan_to_num(index[:, 0], nan=-1e4, posinf=1e4, neginf=-1e4)  # [B, h, w]
+        kernels = self._native_kernels(pos)
+        if kernels is not None:
+            return self._bank.read(_lookup_native, _lookup_native_backward, pos, kernels, self._tables, self.radius)
         out = self._bank.read(_lookup, _lookup_backward, pos, self._consts(pos.device, pos.dtype))
         return out.view(b, h, w, -1).permute(0, 3, 1, 2).contiguous()
+
+    def _native_kernels(self, pos: Tensor) -> native.CorrKernels | None:
+        """The C lookup where it applies: float32 on the CPU, a contiguous pyramid."""
+        flat = self.flat
+        if flat.device.type != "cpu" or flat.dtype != torch.float32 or pos.dtype != torch.float32:
+            return None
+        if not flat.is_contiguous():
+            return None
+        return native.corr_kernels()

@@ -175,19 +175,17 @@ def _tile_products_native(kernels: native.WinogradKernels, x: Tensor, grad: Tens
     rows_max = min(WINOGRAD_WGRAD_TILE_ROWS, ty)
     ubuf = x.new_empty(64 * o * b * rows_max * tx)
     vbuf = x.new_empty(64 * i * b * rows_max * tx)
-    workers = max(1, min(torch.get_num_threads(), i, o))
     for y0 in range(0, ty, WINOGRAD_WGRAD_TILE_ROWS):
         rows = min(WINOGRAD_WGRAD_TILE_ROWS, ty - y0)
         tiles = b * rows * tx
         u, v = ubuf[: 64 * o * tiles].view(64, o, tiles), vbuf[: 64 * i * tiles].view(64, i, tiles)
 
-        def part(k: int, y0: int = y0, rows: int = rows, u: Tensor = u, v: Tensor = v) -> int:
-            return kernels.input_tiles(x.data_ptr(), b, i, h, w, ph, pw, y0, rows, tx, i * k // workers,
-                                       i * (k + 1) // workers, v.data_ptr()) | kernels.grad_tiles(
-                grad.data_ptr(), b, o, ho, wo, y0, rows, tx, o * k // workers, o * (k + 1) // workers, u.data_ptr())
+        def part(k: int, n: int, y0: int = y0, rows: int = rows, u: Tensor = u, v: Tensor = v) -> int:
+            return kernels.input_tiles(x.data_ptr(), b, i, h, w, ph, pw, y0, rows, tx, *native.share(i, k, n),
+                                       v.data_ptr()) | kernels.grad_tiles(
+                grad.data_ptr(), b, o, ho, wo, y0, rows, tx, *native.share(o, k, n), u.data_ptr())
 
-        failed = part(0) if workers == 1 else any(native.thread_pool(workers).map(part, range(workers)))
-        if failed:
+        if any(native.run_parts(part, min(i, o))):
             raise MemoryError("the Winograd tile kernel could not allocate its scratch buffer")
         m.baddbmm_(u, v.transpose(1, 2))
 

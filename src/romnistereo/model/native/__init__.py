@@ -1,14 +1,18 @@
 """Small C kernels for CPU hot spots that no library covers, built on first use (see :mod:`.build`)."""
 
 from romnistereo.model.native.build import (
+    CorrKernels,
     NativeBuildError,
     WinogradKernels,
     build_library,
+    corr_kernels,
     native_enabled,
+    run_parts,
     set_native,
+    share,
     thread_pool,
     winograd_kernels,
 )
 
-__all__ = ["NativeBuildError", "WinogradKernels", "build_library", "native_enabled", "set_native", "thread_pool",
-           "winograd_kernels"]
+__all__ = ["CorrKernels", "NativeBuildError", "WinogradKernels", "build_library", "corr_kernels", "native_enabled",
+           "run_parts", "set_native", "share", "thread_pool", "winograd_kernels"]

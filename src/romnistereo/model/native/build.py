@@ -26,8 +26,10 @@ import tempfile
 import threading
 import warnings
 from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import torch
 
@@ -105,38 +107,84 @@ class WinogradKernels:
     grad_tiles: ctypes._CFuncPtr
 
 
+@dataclass(frozen=True)
+class CorrKernels:
+    """The correlation pyramid's lookup and its gradient, ``corr.c`` (see its comments for the layouts)."""
+
+    lookup: ctypes._CFuncPtr
+    lookup_backward: ctypes._CFuncPtr
+
+
+def _signature(fn: ctypes._CFuncPtr, *argtypes: type) -> ctypes._CFuncPtr:
+    fn.argtypes = list(argtypes)
+    fn.restype = ctypes.c_int
+    return fn
+
+
 def _load_winograd() -> WinogradKernels:
     lib = ctypes.CDLL(str(build_library("winograd")))
     long_, ptr = ctypes.c_long, ctypes.c_void_p
-    kernels = WinogradKernels(lib.romni_winograd_input_tiles, lib.romni_winograd_grad_tiles)
-    kernels.input_tiles.argtypes = [ptr, *[long_] * 11, ptr]
-    kernels.grad_tiles.argtypes = [ptr, *[long_] * 9, ptr]
-    for fn in (kernels.input_tiles, kernels.grad_tiles):
-        fn.restype = ctypes.c_int
+    return WinogradKernels(_signature(lib.romni_winograd_input_tiles, ptr, *[long_] * 11, ptr),
+                           _signature(lib.romni_winograd_grad_tiles, ptr, *[long_] * 9, ptr))
+
+
+def _load_corr() -> CorrKernels:
+    lib = ctypes.CDLL(str(build_library("corr")))
+    long_, ptr = ctypes.c_long, ctypes.c_void_p
+    args = (ptr, ptr, long_, long_, long_, long_, ptr, ptr, long_, long_, long_, ptr)
+    kernels = CorrKernels(_signature(lib.romni_corr_lookup, *args), _signature(lib.romni_corr_lookup_backward, *args))
+    for fn in (kernels.lookup, kernels.lookup_backward):
+        fn.restype = None
     return kernels
 
 
-_loaded: dict[str, WinogradKernels | None] = {}
+_loaded: dict[str, object] = {}
+
+
+def _kernels(name: str, load: Callable[[], object]) -> object:
+    """``load()`` once per process; ``None`` where switched off or impossible (one warning, naming the cause)."""
+    if not _state["enabled"]:
+        return None
+    if name not in _loaded:
+        with _lock:
+            if name not in _loaded:
+                try:
+                    _loaded[name] = load()
+                except (NativeBuildError, OSError, AttributeError) as err:
+                    warnings.warn(f"romnistereo's C kernels ({name}.c) are unavailable, using the slower torch path: "
+                                  f"{err}", RuntimeWarning, stacklevel=3)
+                    _loaded[name] = None
+    return _loaded[name]
 
 
 def winograd_kernels() -> WinogradKernels | None:
-    """The Winograd tile kernels, built and loaded on the first call; ``None`` where switched off or impossible
-    (one warning per process, naming the cause)."""
-    if not _state["enabled"]:
-        return None
-    if "winograd" not in _loaded:
-        with _lock:
-            if "winograd" not in _loaded:
-                try:
-                    _loaded["winograd"] = _load_winograd()
-                except (NativeBuildError, OSError, AttributeError) as err:
-                    warnings.warn(f"romnistereo's C kernels are unavailable, using the slower torch path: {err}",
-                                  RuntimeWarning, stacklevel=2)
-                    _loaded["winograd"] = None
-    return _loaded["winograd"]
+    """The Winograd tile kernels, built and loaded on the first call (``None``: use the torch path)."""
+    return _kernels("winograd", _load_winograd)  # type: ignore[return-value]
+
+
+def corr_kernels() -> CorrKernels | None:
+    """The correlation lookup kernels, built and loaded on the first call (``None``: use the torch path)."""
+    return _kernels("corr", _load_corr)  # type: ignore[return-value]
 
 
 @functools.lru_cache(maxsize=4)
 def thread_pool(workers: int) -> ThreadPoolExecutor:
-    """A pool of ``workers`` threads for splitting a kernel's channels (ctypes calls release the GIL)."""
+    """A pool of ``workers`` threads for splitting a kernel's work (ctypes calls release the GIL)."""
     return ThreadPoolExecutor(max_workers=workers, thread_name_prefix="romni-native")
+
+
+R = TypeVar("R")
+
+
+def run_parts(part: Callable[[int, int], R], items: int) -> list[R]:
+    """``part(k, n)`` for k = 0 .. n-1 in parallel, n = torch's intra-op thread count (at most ``items``, at least
+    1); the k-th part takes its :func:`share` of the items."""
+    workers = max(1, min(torch.get_num_threads(), items))
+    if workers == 1:
+        return [part(0, 1)]
+    return list(thread_pool(workers).map(part, range(workers), [workers] * workers))
+
+
+def share(items: int, k: int, n: int) -> tuple[int, int]:
+    """The k-th of n contiguous, near-equal ranges of ``items``: (first, end)."""
+    return items * k // n, items * (k + 1) // n
