@@ -3,9 +3,11 @@
     python benchmarks/kernels.py [--threads 1]
 
 Prints, for this machine: conv rates of the update block's shapes (oneDNN NCHW / NHWC, NNPACK Winograd, bf16),
-the single-output head conv and its 1x1 + shifted-sum form, weight-gradient rates (NCHW vs NHWC, batch 1 vs 12), the extractor's
-32-channel conv (NCHW vs NHWC), the bilinear gather (grid_sample vs embedding_bag, by table width) and the copy
-bandwidth. Minimum of several runs of process CPU time (robust on a shared machine).
+the single-output head conv and its 1x1 + shifted-sum form, weight-gradient rates (NCHW vs NHWC, batch 1 vs 12), the
+Winograd weight gradient with its tile transforms in torch ops and in C (romnistereo.model.native), the correlation
+lookup in torch ops and in C, the extractor's 32-channel conv (NCHW vs NHWC), the bilinear gather (grid_sample vs
+embedding_bag, by table width) and the copy bandwidth. Minimum of several runs of process CPU time (robust on a
+shared machine).
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ import time
 import torch
 import torch.nn.functional as F
 
+from romnistereo.model import fastconv, native
+from romnistereo.model.corr import CorrPyramid
 from romnistereo.model.fastconv import single_output_conv2d
 
 
@@ -77,6 +81,25 @@ def main() -> None:
             res.append(fl / best(lambda: torch.ops.aten.convolution_backward(
                 c, a, b, None, [1, 1], [1, 1], [1, 1], False, [0, 0], 1, [False, True, False]), 3) / 1e9)
         print(f"  {cin} -> {cout} at {hw}, batch {bs}: NCHW {res[0]:.0f}, NHWC {res[1]:.0f}")
+    print("\nWinograd weight gradient at 80x320 (ms; oneDNN / transforms in torch ops / in C):")
+    for cin, cout in ((128, 127), (64, 64), (140, 24)):
+        x, g = torch.randn(1, cin, 80, 320), torch.randn(1, cout, 80, 320)
+        w = torch.zeros(cout, cin, 3, 3)
+        row = [best(lambda: torch.ops.aten.convolution_backward(g, x, w, None, [1, 1], [1, 1], [1, 1], False, [0, 0], 1,
+                                                                [False, True, False]), 3)]
+        for on in (False, True):
+            native.set_native(on)
+            row.append(best(lambda: fastconv.winograd_weight_grad(x, g, (1, 1)), 3))
+        print(f"  {cin} -> {cout}: " + " / ".join(f"{1e3 * t:.1f}" for t in row))
+    print("\ncorrelation lookup, 80x320 pixels, 4 levels of 96 planes, radius 4 (ms; torch ops / C):")
+    with torch.no_grad():
+        pyramid = CorrPyramid.from_correlation(torch.randn(1, 80, 320, 96), 4, 4)
+        index = torch.rand(1, 1, 80, 320) * 96
+        row = []
+        for on in (False, True):
+            native.set_native(on)
+            row.append(best(lambda: pyramid(index), 5))
+        print("  " + " / ".join(f"{1e3 * t:.2f}" for t in row))
     print("\nbilinear gather of 2.46 M sphere points from a 386x402 table (ns per point):")
     with torch.no_grad():
         P, rows = 80 * 320 * 96, 386 * 402

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import time
 from pathlib import Path
 
 import pytest
@@ -152,3 +153,31 @@ def test_corr_lookup_without_kernels_takes_the_torch_path(fresh_loader: None, mo
     pyramid = CorrPyramid.from_correlation(torch.randn(1, 2, 3, 16), 2, 1)
     assert pyramid._native_kernels(torch.zeros(1, 2, 3)) is None
     assert pyramid(torch.full((1, 1, 2, 3), 4.0)).shape == (1, 6, 2, 3)
+
+
+@needs_cc
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="no fork on this platform")
+def test_a_forked_child_starts_without_the_parents_thread_pools() -> None:
+    """A DataLoader worker forked after the parent used the kernels' thread pool has none of its threads: it must
+    not reuse the pool (its work would wait forever), and with its one torch thread it computes the same gradient."""
+    torch.manual_seed(0)
+    x, grad = torch.randn(1, 32, 12, 18), torch.randn(1, 32, 12, 18)
+    exp = fastconv.winograd_weight_grad(x, grad, (1, 1))
+    native.run_parts(lambda k, n: None, 2)  # the parent's pool of 2 now exists (on a 1-thread torch: of 1, unused)
+    pid = os.fork()
+    if pid == 0:  # the child: exit 0 only if it has no pools and computes the same gradient
+        torch.set_num_threads(1)  # as a DataLoader worker does
+        ok = native.thread_pool.cache_info().currsize == 0
+        got = fastconv.winograd_weight_grad(x, grad, (1, 1))  # 1 thread: other GEMM rounding than the parent's
+        ok = ok and bool((got - exp).abs().max() <= 1e-5 * exp.abs().max())
+        os._exit(0 if ok else 1)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            assert os.waitstatus_to_exitcode(status) == 0
+            return
+        time.sleep(0.05)
+    os.kill(pid, 9)
+    os.waitpid(pid, 0)
+    pytest.fail("the forked child hung")

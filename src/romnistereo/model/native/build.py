@@ -173,6 +173,10 @@ def thread_pool(workers: int) -> ThreadPoolExecutor:
     return ThreadPoolExecutor(max_workers=workers, thread_name_prefix="romni-native")
 
 
+# A forked child (a DataLoader worker) has none of the parent's pool threads: it starts its own pools.
+os.register_at_fork(after_in_child=thread_pool.cache_clear)
+
+
 R = TypeVar("R")
 
 
