@@ -30,15 +30,20 @@ static long clamp_tap(long t, long size) {
 #define BLOCK 64
 #define MAX_CHANNELS 256
 
+/* Pixels in the block from p0 (pixel q0 of its batch element): at most BLOCK, within p_hi and the element. */
+static long block_length(long p0, long p_hi, long q0, long hw) {
+    long n = p_hi - p0;
+    if (n > BLOCK) n = BLOCK;
+    return n > hw - q0 ? hw - q0 : n;
+}
+
 void romni_corr_lookup(const float *flat, const float *pos, long B, long hw, long P, long levels, const int64_t *first,
                        const int64_t *size, long radius, long p_lo, long p_hi, float *out) {
+    (void)B; /* implied by the pixel range */
     long taps = 2 * radius + 1, channels = levels * taps;
     float buf[MAX_CHANNELS * BLOCK];
     for (long p0 = p_lo; p0 < p_hi;) {
-        long b = p0 / hw, q0 = p0 - b * hw;
-        long n = p_hi - p0;
-        if (n > BLOCK) n = BLOCK;
-        if (n > hw - q0) n = hw - q0; /* a block stays within one batch element */
+        long b = p0 / hw, q0 = p0 - b * hw, n = block_length(p0, p_hi, q0, hw);
         for (long j = 0; j < n; ++j) {
             const float *row = flat + (p0 + j) * P;
             float scale = 1.0f;
@@ -66,13 +71,11 @@ void romni_corr_lookup(const float *flat, const float *pos, long B, long hw, lon
 void romni_corr_lookup_backward(const float *grad, const float *pos, long B, long hw, long P, long levels,
                                 const int64_t *first, const int64_t *size, long radius, long p_lo, long p_hi,
                                 float *buffer) {
+    (void)B; /* implied by the pixel range */
     long taps = 2 * radius + 1, channels = levels * taps;
     float buf[MAX_CHANNELS * BLOCK];
     for (long p0 = p_lo; p0 < p_hi;) {
-        long b = p0 / hw, q0 = p0 - b * hw;
-        long n = p_hi - p0;
-        if (n > BLOCK) n = BLOCK;
-        if (n > hw - q0) n = hw - q0;
+        long b = p0 / hw, q0 = p0 - b * hw, n = block_length(p0, p_hi, q0, hw);
         const float *g = grad + b * channels * hw + q0;
         for (long c = 0; c < channels; ++c)
             memcpy(buf + c * BLOCK, g + c * hw, sizeof(float) * n);

@@ -81,55 +81,50 @@ static void gather(const float *plane, long h, long w, long first, long count, l
     }
 }
 
-/* B^T X B of the 8x8 input tiles (stride 6, the conv's padding ph, pw) of tile rows y0 .. y0 + rows -> v. */
-int romni_winograd_input_tiles(const float *x, long B, long C, long H, long W, long ph, long pw, long y0, long rows,
-                               long tx, long c_lo, long c_hi, float *v) {
-    long T = B * rows * tx, L = 8 * tx;
-    float *P = malloc(sizeof(float) * 128 * tx);
+/* A 1-D transform applied to `width` rows of n values (in: rows `is` floats apart) giving 8 rows (`os` apart). */
+typedef void (*rows_fn)(const float *in, long is, float *out, long os, long n);
+
+static void bt8_rows(const float *i, long is, float *o, long os, long n) {
+    bt8(i, i + is, i + 2 * is, i + 3 * is, i + 4 * is, i + 5 * is, i + 6 * is, i + 7 * is,
+        o, o + os, o + 2 * os, o + 3 * os, o + 4 * os, o + 5 * os, o + 6 * os, o + 7 * os, n);
+}
+
+static void a6_rows(const float *i, long is, float *o, long os, long n) {
+    a6(i, i + is, i + 2 * is, i + 3 * is, i + 4 * is, i + 5 * is,
+       o, o + os, o + 2 * os, o + 3 * os, o + 4 * os, o + 5 * os, o + 6 * os, o + 7 * os, n);
+}
+
+/* M X M^T of the width x width tiles at stride 6 of maps src [B, C, H, W] (tile row r starts at map row
+ * 6 * (y0 + r) - top, tile column k at map column 6k - left; zeros outside) -> out [64, C, T]. */
+static int transform_tiles(const float *src, long B, long C, long H, long W, long top, long left, long y0, long rows,
+                           long tx, long c_lo, long c_hi, long width, rows_fn transform, float *out) {
+    long T = B * rows * tx, L = width * tx;
+    float *P = malloc(sizeof(float) * (width + 8) * L);
     if (!P) return 1;
-    float *Q = P + 64 * tx;
+    float *Q = P + width * L;
+    long ps = C * T; /* from one transform point to the next in out */
     for (long b = 0; b < B; ++b)
         for (long c = c_lo; c < c_hi; ++c)
             for (long r = 0; r < rows; ++r) {
-                gather(x + (b * C + c) * H * W, H, W, 6 * (y0 + r) - ph, 8, 8, pw, 6, tx, P);
-                /* Down the tile's rows (all 8 columns of every tile at once), then along each row. */
-                bt8(P, P + L, P + 2 * L, P + 3 * L, P + 4 * L, P + 5 * L, P + 6 * L, P + 7 * L,
-                    Q, Q + L, Q + 2 * L, Q + 3 * L, Q + 4 * L, Q + 5 * L, Q + 6 * L, Q + 7 * L, L);
-                float *out = v + c * T + (b * rows + r) * tx;
-                long ps = C * T; /* from one transform point to the next in v */
-                for (long i = 0; i < 8; ++i) {
-                    const float *q = Q + i * L;
-                    float *o = out + 8 * i * ps;
-                    bt8(q, q + tx, q + 2 * tx, q + 3 * tx, q + 4 * tx, q + 5 * tx, q + 6 * tx, q + 7 * tx,
-                        o, o + ps, o + 2 * ps, o + 3 * ps, o + 4 * ps, o + 5 * ps, o + 6 * ps, o + 7 * ps, tx);
-                }
+                gather(src + (b * C + c) * H * W, H, W, 6 * (y0 + r) - top, width, width, left, 6, tx, P);
+                /* Down the tiles' rows (all columns of every tile at once), then along each row. */
+                transform(P, L, Q, L, L);
+                float *o = out + c * T + (b * rows + r) * tx;
+                for (long i = 0; i < 8; ++i)
+                    transform(Q + i * L, tx, o + 8 * i * ps, ps, tx);
             }
     free(P);
     return 0;
 }
 
+/* B^T X B of the 8x8 input tiles (stride 6, the conv's padding ph, pw) of tile rows y0 .. y0 + rows -> v. */
+int romni_winograd_input_tiles(const float *x, long B, long C, long H, long W, long ph, long pw, long y0, long rows,
+                               long tx, long c_lo, long c_hi, float *v) {
+    return transform_tiles(x, B, C, H, W, ph, pw, y0, rows, tx, c_lo, c_hi, 8, bt8_rows, v);
+}
+
 /* A dY A^T of the 6x6 output-gradient tiles (zero past the map's edges) of tile rows y0 .. y0 + rows -> u. */
 int romni_winograd_grad_tiles(const float *g, long B, long O, long Ho, long Wo, long y0, long rows, long tx,
                               long c_lo, long c_hi, float *u) {
-    long T = B * rows * tx, L = 6 * tx;
-    float *P = malloc(sizeof(float) * 84 * tx);
-    if (!P) return 1;
-    float *Q = P + 36 * tx;
-    for (long b = 0; b < B; ++b)
-        for (long c = c_lo; c < c_hi; ++c)
-            for (long r = 0; r < rows; ++r) {
-                gather(g + (b * O + c) * Ho * Wo, Ho, Wo, 6 * (y0 + r), 6, 6, 0, 6, tx, P);
-                a6(P, P + L, P + 2 * L, P + 3 * L, P + 4 * L, P + 5 * L,
-                   Q, Q + L, Q + 2 * L, Q + 3 * L, Q + 4 * L, Q + 5 * L, Q + 6 * L, Q + 7 * L, L);
-                float *out = u + c * T + (b * rows + r) * tx;
-                long ps = O * T;
-                for (long i = 0; i < 8; ++i) {
-                    const float *q = Q + i * L;
-                    float *o = out + 8 * i * ps;
-                    a6(q, q + tx, q + 2 * tx, q + 3 * tx, q + 4 * tx, q + 5 * tx,
-                       o, o + ps, o + 2 * ps, o + 3 * ps, o + 4 * ps, o + 5 * ps, o + 6 * ps, o + 7 * ps, tx);
-                }
-            }
-    free(P);
-    return 0;
+    return transform_tiles(g, B, O, Ho, Wo, 0, 0, y0, rows, tx, c_lo, c_hi, 6, a6_rows, u);
 }
