@@ -24,4 +24,4 @@ precision: fp32              # fp32 | bf16 (autocast convs/matmuls to bfloat16, 
 zero_beyond_last_plane: true # official context lookup quirk (zeros at/after the last plane); false = clamped
 seam_padding: zeros          # zeros (official) | circular (wrap the panorama's left/right seam)
 checkpoint_updates: false    # true: recompute activations in the backward pass (paper size C = 4: ~0.45x the official's training memory, ~30 % slower)
-recompute_cheap: false       # true: recompute the extractor and the update block's cheap activations in the backward pass (same gradients; paper size C = 4: 0.50x the official's training memory instead of 0.78x, ~4 % slower)
+recompute_cheap: false       # true: recompute the extractor and the update block's cheap activations in the backward pass (same gradients; paper size C = 4: 0.50x the official's training memory instead of 0.74-0.78x, ~4 % slower)
