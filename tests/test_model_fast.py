@@ -158,15 +158,20 @@ def _graph_has(t: torch.Tensor, node: str) -> bool:
     return bool(graph_nodes(t, node))
 
 
+@pytest.mark.parametrize("backward", ["native", "torch"])
 @pytest.mark.parametrize("grid_embedding", [True, False])
 @pytest.mark.parametrize("outputs", ["both", "reference", "correlation"])
-def test_fused_training_volumes_in_ragged_chunks(grid_embedding: bool, outputs: str,
+def test_fused_training_volumes_in_ragged_chunks(grid_embedding: bool, outputs: str, backward: str,
                                                  monkeypatch: pytest.MonkeyPatch) -> None:
     """The opposite-adaptive training pass (one autograd function, chunks of 100 of the 512 points, the last one
-    ragged) gives the classic path's values and gradients, also when only one of its outputs is used."""
+    ragged) gives the classic path's values and gradients, also when only one of its outputs is used; its
+    backward pass by the C kernel (``volumes.c``) and in torch ops."""
     import romnistereo.model.generators as generators_module
 
     monkeypatch.setattr(generators_module, "TRAIN_CHUNK_POINTS", 100)
+    monkeypatch.setitem(native.build._state, "enabled", backward == "native")
+    if backward == "native" and native.volume_kernels() is None:
+        pytest.skip("the C kernels do not build here (no C compiler)")
     torch.manual_seed(0)
     model = RomniStereo(base_channel=3, num_invdepth=16,
                         volume_generator=partial(OppositeAdaptive, grid_embedding=grid_embedding))

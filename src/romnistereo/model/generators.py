@@ -18,6 +18,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
+from romnistereo.model import native
 from romnistereo.model.sweep import NUM_CAMERAS, SweepTable
 
 FRONT, RIGHT, BACK, LEFT = 0, 1, 2, 3
@@ -204,18 +205,32 @@ class _OppositeVolumes(torch.autograd.Function):
 
         # One blend at a time, in two full-size buffers: first (first camera's volume gradient G w, the hidden
         # layer's gradient), then the first buffer again for the second camera's G (1 - w). (Three buffers for
-        # both blends at once were 236 MB at paper size, C = 4, on top of the backward pass's peak.)
+        # both blends at once were 236 MB at paper size, C = 4, on top of the backward pass's peak.) The second
+        # blend reuses both: at 39 MB each they are above glibc's mmap threshold, and fresh ones cost ~10 k page
+        # faults each (~25 ms).
         grads: list[Tensor | None] = [None] * NUM_CAMERAS
         params: list[Tensor] = []
         ones = ref.new_ones(c)
+        kernels = _volume_kernels(ref, c)
+        buffers: list[Tensor] = []
+        g_ref = g_ref.contiguous() if g_ref is not None and kernels is not None else g_ref
+        g_corr = g_corr.contiguous() if g_corr is not None and kernels is not None else g_corr
         for k, ((cam1, cam2), w2) in enumerate((((FRONT, BACK), w2_ref), ((RIGHT, LEFT), w2_tgt))):
             diff, hidden, weight = saved[3 * k : 3 * k + 3]
             g_b1, g_w2, g_b2 = torch.zeros_like(w2), torch.zeros_like(w2), w2.new_zeros(())
             if g_corr is None and (k == 1 or g_ref is None):  # this blend's output has no gradient
                 params += [g_b1, g_w2, g_b2]
                 continue
-            g_vol, g_hid = ref.new_empty(ref.shape), ref.new_empty(ref.shape)
-            for s, e in bounds:
+            if not buffers:
+                buffers += [ref.new_empty(ref.shape), ref.new_empty(ref.shape)]
+            g_vol, g_hid = buffers
+            blend = (g_ref if k == 0 else None, g_corr, (tgt, ref)[k], diff, hidden, weight, w2.contiguous())
+            if kernels is not None:
+                sums = _blend_backward_native(kernels, blend, inv, False, g_vol, g_hid)
+                g_b1.add_(sums[:c].float())
+                g_w2.add_(sums[c : 2 * c].float())
+                g_b2.add_(sums[2 * c].float())
+            for s, e in bounds if kernels is None else ():
                 grad = output_grad(k, s, e)
                 d, h, wt = diff[s:e], hidden[s:e], weight[s:e]
                 # d out / d weight = diff; d weight / d logit = w (1 - w); the ReLU passes where hidden > 0.
@@ -230,13 +245,45 @@ class _OppositeVolumes(torch.autograd.Function):
             hid = [sweep.gather_transposed(g_hid, cam) if ctx.needs_input_grad[cam] else None for cam in (cam1, cam2)]
             if ctx.needs_input_grad[cam1]:
                 grads[cam1] = torch.cat([sweep.gather_transposed(g_vol, cam1), hid[0]], 1)
-            del g_hid
             if ctx.needs_input_grad[cam2]:
-                for s, e in bounds:
+                if kernels is not None:
+                    _blend_backward_native(kernels, blend, inv, True, g_vol, None)
+                for s, e in bounds if kernels is None else ():
                     torch.sub(output_grad(k, s, e), g_vol[s:e], out=g_vol[s:e])  # G (1 - w) = G - G w
                 grads[cam2] = torch.cat([sweep.gather_transposed(g_vol, cam2), hid[1]], 1)
         b1r, w2r, b2r, b1t, w2t, b2t = params
         return (*grads, b1r, w2r, b2r.reshape(1), b1t, w2t, b2t.reshape(1), None, None)
+
+
+def _volume_kernels(ref: Tensor, c: int) -> native.VolumeKernels | None:
+    """The fused blend backward where it applies (float32 on the CPU, at most its channel count)."""
+    if ref.device.type != "cpu" or ref.dtype != torch.float32:
+        return None
+    kernels = native.volume_kernels()
+    return kernels if kernels is not None and c <= kernels.max_channels else None
+
+
+def _blend_backward_native(kernels: native.VolumeKernels, blend: tuple[Tensor | None, ...], inv: float,
+                           second: bool, g_vol: Tensor, g_hid: Tensor | None) -> Tensor:
+    """One blend's backward over all points by the C kernel (``volumes.c``): blend = (g_ref or None, g_corr or
+    None, the other blend's output, diff, hidden, weight [points], w2 [C]), all contiguous. Writes g_vol (G w, or
+    G (1 - w) with ``second``) and g_hid [points, C]; returns the float64 sums [2C + 1] (b1's, w2's and b2's
+    gradients; zeros with ``second``)."""
+    g_ref, g_corr, other, diff, hidden, weight, w2 = blend
+    points, c = other.shape
+    parts = max(1, min(torch.get_num_threads(), points))
+    sums = torch.zeros(parts, 2 * c + 1, dtype=torch.float64)
+
+    def ptr(t: Tensor | None) -> int | None:
+        return None if t is None else t.data_ptr()
+
+    def part(k: int, n: int) -> None:
+        kernels.blend_backward(ptr(g_ref), ptr(g_corr), other.data_ptr(), diff.data_ptr(), hidden.data_ptr(),
+                               weight.data_ptr(), w2.data_ptr(), c, inv, *native.share(points, k, n), int(second),
+                               g_vol.data_ptr(), ptr(g_hid), sums[k].data_ptr())
+
+    native.run_parts(part, points)
+    return sums.sum(0)
 
 
 def _check_volumes(volumes: list[Tensor]) -> None:

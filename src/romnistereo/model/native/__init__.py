@@ -3,6 +3,7 @@
 from romnistereo.model.native.build import (
     CorrKernels,
     NativeBuildError,
+    VolumeKernels,
     WinogradKernels,
     build_library,
     corr_kernels,
@@ -11,8 +12,9 @@ from romnistereo.model.native.build import (
     set_native,
     share,
     thread_pool,
+    volume_kernels,
     winograd_kernels,
 )
 
-__all__ = ["CorrKernels", "NativeBuildError", "WinogradKernels", "build_library", "corr_kernels", "native_enabled",
-           "run_parts", "set_native", "share", "thread_pool", "winograd_kernels"]
+__all__ = ["CorrKernels", "NativeBuildError", "VolumeKernels", "WinogradKernels", "build_library", "corr_kernels", "native_enabled",
+           "run_parts", "set_native", "share", "thread_pool", "volume_kernels", "winograd_kernels"]

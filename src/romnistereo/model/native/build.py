@@ -138,6 +138,24 @@ def _load_corr() -> CorrKernels:
     return kernels
 
 
+@dataclass(frozen=True)
+class VolumeKernels:
+    """The fused backward pass of an opposite adaptive blend, ``volumes.c`` (see its comments)."""
+
+    blend_backward: ctypes._CFuncPtr
+
+    max_channels: int = 256
+
+
+def _load_volumes() -> VolumeKernels:
+    lib = ctypes.CDLL(str(build_library("volumes")))
+    long_, ptr = ctypes.c_long, ctypes.c_void_p
+    fn = _signature(lib.romni_blend_backward, *[ptr] * 7, long_, ctypes.c_float, long_, long_, ctypes.c_int, ptr, ptr,
+                    ptr)
+    fn.restype = None
+    return VolumeKernels(fn)
+
+
 _loaded: dict[str, object] = {}
 
 
@@ -160,6 +178,11 @@ def _kernels(name: str, load: Callable[[], object]) -> object:
 def winograd_kernels() -> WinogradKernels | None:
     """The Winograd tile kernels, built and loaded on the first call (``None``: use the torch path)."""
     return _kernels("winograd", _load_winograd)  # type: ignore[return-value]
+
+
+def volume_kernels() -> VolumeKernels | None:
+    """The blend backward kernel, built and loaded on the first call (``None``: use the torch path)."""
+    return _kernels("volumes", _load_volumes)  # type: ignore[return-value]
 
 
 def corr_kernels() -> CorrKernels | None:
