@@ -16,5 +16,5 @@ from romnistereo.model.native.build import (
     winograd_kernels,
 )
 
-__all__ = ["CorrKernels", "NativeBuildError", "VolumeKernels", "WinogradKernels", "build_library", "corr_kernels", "native_enabled",
-           "run_parts", "set_native", "share", "thread_pool", "volume_kernels", "winograd_kernels"]
+__all__ = ["CorrKernels", "NativeBuildError", "VolumeKernels", "WinogradKernels", "build_library", "corr_kernels",
+           "native_enabled", "run_parts", "set_native", "share", "thread_pool", "volume_kernels", "winograd_kernels"]
