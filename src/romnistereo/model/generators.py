@@ -230,17 +230,19 @@ class _OppositeVolumes(torch.autograd.Function):
                 g_b1.add_(sums[:c].float())
                 g_w2.add_(sums[c : 2 * c].float())
                 g_b2.add_(sums[2 * c].float())
-            for s, e in bounds if kernels is None else ():
-                grad = output_grad(k, s, e)
-                d, h, wt = diff[s:e], hidden[s:e], weight[s:e]
-                # d out / d weight = diff; d weight / d logit = w (1 - w); the ReLU passes where hidden > 0.
-                g_logit = torch.mv(grad * d, ones).mul_(wt * (1 - wt))
-                # ReLU's own backward kernel (a masked_fill_ of hidden <= 0 runs ~20x slower).
-                gh = torch.ops.aten.threshold_backward.grad_input(g_logit[:, None] * w2, h, 0, grad_input=g_hid[s:e])
-                torch.mul(grad, wt[:, None], out=g_vol[s:e])
-                g_b1.add_(gh.sum(0))
-                g_w2.add_(torch.mv(h.t(), g_logit))
-                g_b2.add_(g_logit.sum())
+            else:
+                for s, e in bounds:
+                    grad = output_grad(k, s, e)
+                    d, h, wt = diff[s:e], hidden[s:e], weight[s:e]
+                    # d out / d weight = diff; d weight / d logit = w (1 - w); the ReLU passes where hidden > 0.
+                    g_logit = torch.mv(grad * d, ones).mul_(wt * (1 - wt))
+                    # ReLU's own backward kernel (a masked_fill_ of hidden <= 0 runs ~20x slower).
+                    gh = torch.ops.aten.threshold_backward.grad_input(g_logit[:, None] * w2, h, 0,
+                                                                      grad_input=g_hid[s:e])
+                    torch.mul(grad, wt[:, None], out=g_vol[s:e])
+                    g_b1.add_(gh.sum(0))
+                    g_w2.add_(torch.mv(h.t(), g_logit))
+                    g_b2.add_(g_logit.sum())
             params += [g_b1, g_w2, g_b2]
             hid = [sweep.gather_transposed(g_hid, cam) if ctx.needs_input_grad[cam] else None for cam in (cam1, cam2)]
             if ctx.needs_input_grad[cam1]:
@@ -248,8 +250,9 @@ class _OppositeVolumes(torch.autograd.Function):
             if ctx.needs_input_grad[cam2]:
                 if kernels is not None:
                     _blend_backward_native(kernels, blend, inv, True, g_vol, None)
-                for s, e in bounds if kernels is None else ():
-                    torch.sub(output_grad(k, s, e), g_vol[s:e], out=g_vol[s:e])  # G (1 - w) = G - G w
+                else:
+                    for s, e in bounds:
+                        torch.sub(output_grad(k, s, e), g_vol[s:e], out=g_vol[s:e])  # G (1 - w) = G - G w
                 grads[cam2] = torch.cat([sweep.gather_transposed(g_vol, cam2), hid[1]], 1)
         b1r, w2r, b2r, b1t, w2t, b2t = params
         return (*grads, b1r, w2r, b2r.reshape(1), b1t, w2t, b2t.reshape(1), None, None)
@@ -271,19 +274,18 @@ def _blend_backward_native(kernels: native.VolumeKernels, blend: tuple[Tensor | 
     gradients; zeros with ``second``)."""
     g_ref, g_corr, other, diff, hidden, weight, w2 = blend
     points, c = other.shape
-    parts = max(1, min(torch.get_num_threads(), points))
-    sums = torch.zeros(parts, 2 * c + 1, dtype=torch.float64)
 
     def ptr(t: Tensor | None) -> int | None:
         return None if t is None else t.data_ptr()
 
-    def part(k: int, n: int) -> None:
+    def part(k: int, n: int) -> Tensor:
+        sums = torch.zeros(2 * c + 1, dtype=torch.float64)  # this part's own partial sums
         kernels.blend_backward(ptr(g_ref), ptr(g_corr), other.data_ptr(), diff.data_ptr(), hidden.data_ptr(),
                                weight.data_ptr(), w2.data_ptr(), c, inv, *native.share(points, k, n), int(second),
-                               g_vol.data_ptr(), ptr(g_hid), sums[k].data_ptr())
+                               g_vol.data_ptr(), ptr(g_hid), sums.data_ptr())
+        return sums
 
-    native.run_parts(part, points)
-    return sums.sum(0)
+    return torch.stack(native.run_parts(part, points)).sum(0)
 
 
 def _check_volumes(volumes: list[Tensor]) -> None:

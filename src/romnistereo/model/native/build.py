@@ -115,27 +115,26 @@ class CorrKernels:
     lookup_backward: ctypes._CFuncPtr
 
 
-def _signature(fn: ctypes._CFuncPtr, *argtypes: type) -> ctypes._CFuncPtr:
+def _signature(fn: ctypes._CFuncPtr, restype: type | None, *argtypes: type) -> ctypes._CFuncPtr:
     fn.argtypes = list(argtypes)
-    fn.restype = ctypes.c_int
+    fn.restype = restype
     return fn
 
 
 def _load_winograd() -> WinogradKernels:
     lib = ctypes.CDLL(str(build_library("winograd")))
     long_, ptr = ctypes.c_long, ctypes.c_void_p
-    return WinogradKernels(_signature(lib.romni_winograd_input_tiles, ptr, *[long_] * 11, ptr),
-                           _signature(lib.romni_winograd_grad_tiles, ptr, *[long_] * 9, ptr))
+    int_ = ctypes.c_int
+    return WinogradKernels(_signature(lib.romni_winograd_input_tiles, int_, ptr, *[long_] * 11, ptr),
+                           _signature(lib.romni_winograd_grad_tiles, int_, ptr, *[long_] * 9, ptr))
 
 
 def _load_corr() -> CorrKernels:
     lib = ctypes.CDLL(str(build_library("corr")))
     long_, ptr = ctypes.c_long, ctypes.c_void_p
     args = (ptr, ptr, long_, long_, long_, long_, ptr, ptr, long_, long_, long_, ptr)
-    kernels = CorrKernels(_signature(lib.romni_corr_lookup, *args), _signature(lib.romni_corr_lookup_backward, *args))
-    for fn in (kernels.lookup, kernels.lookup_backward):
-        fn.restype = None
-    return kernels
+    return CorrKernels(_signature(lib.romni_corr_lookup, None, *args),
+                       _signature(lib.romni_corr_lookup_backward, None, *args))
 
 
 @dataclass(frozen=True)
@@ -150,10 +149,8 @@ class VolumeKernels:
 def _load_volumes() -> VolumeKernels:
     lib = ctypes.CDLL(str(build_library("volumes")))
     long_, ptr = ctypes.c_long, ctypes.c_void_p
-    fn = _signature(lib.romni_blend_backward, *[ptr] * 7, long_, ctypes.c_float, long_, long_, ctypes.c_int, ptr, ptr,
-                    ptr)
-    fn.restype = None
-    return VolumeKernels(fn)
+    return VolumeKernels(_signature(lib.romni_blend_backward, None, *[ptr] * 7, long_, ctypes.c_float, long_, long_,
+                                    ctypes.c_int, ptr, ptr, ptr))
 
 
 _loaded: dict[str, object] = {}
