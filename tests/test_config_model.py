@@ -100,13 +100,23 @@ def test_model_level_flags_reach_the_parts(hydra_conf: None) -> None:
     _, model = build(["model.zero_beyond_last_plane=false", "model.seam_padding=circular"])
     assert model.context.zero_beyond_last_plane is False
     assert model.update_block.gru.convz.seam_padding == "circular"
-    # Training memory modes: off by default, each one a config key.
-    _, default = build([])
-    assert (default.recompute_cheap, default.checkpoint_updates) == (False, False)
-    _, cheap = build(["model.recompute_cheap=true", "model.checkpoint_updates=true"])
-    assert (cheap.recompute_cheap, cheap.checkpoint_updates) == (True, True)
+    # Training memory: one config key, 'light' by default.
+    assert build([])[1].recompute == "light"
+    assert build(["model.recompute=all"])[1].recompute == "all"
+    with pytest.raises(InstantiationException, match=r"model\.recompute\).*none, light, cheap, all.*'most'"):
+        build(["model.recompute=most"])
+
+
+def test_deprecated_memory_flags_keep_their_meaning(hydra_conf: None) -> None:
+    """Run configs written before ``model.recompute`` (checkpoint_updates / recompute_cheap) still build, with the
+    level each flag meant and a warning that names the new key; a non-boolean flag names its key."""
+    for flags, level in ((["false", "false"], "none"), (["false", "true"], "cheap"), (["true", "false"], "all"),
+                         (["true", "true"], "all")):
+        with pytest.warns(DeprecationWarning, match=f"model.recompute={level}"):
+            _, model = build([f"+model.checkpoint_updates={flags[0]}", f"+model.recompute_cheap={flags[1]}"])
+        assert model.recompute == level
     with pytest.raises(InstantiationException, match=r"model\.recompute_cheap.*'maybe'"):
-        build(["model.recompute_cheap=maybe"])
+        build(["+model.recompute_cheap=maybe"])
 
 
 def test_unknown_choice_lists_options(hydra_conf: None) -> None:

@@ -68,16 +68,15 @@ def test_fused_volumes_equal_the_classic_path(generator: str) -> None:
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("mode", ["default", "checkpoint_updates", "recompute_cheap"])
+@pytest.mark.parametrize("recompute", ["none", "light", "cheap", "all"])
 @pytest.mark.parametrize("generator", sorted(GENERATORS))
-def test_training_with_a_frozen_extractor(generator: str, mode: str) -> None:
+def test_training_with_a_frozen_extractor(generator: str, recompute: str) -> None:
     """A frozen extractor (features that need no gradient) still trains the volume generator and the update block:
     the fused volume pass takes its training form whenever the generator has parameters to learn (also when the
-    low-memory mode recomputes it, and when the cheap mode checkpoints the extractor)."""
+    'all' level recomputes it, and when the other levels checkpoint the extractor)."""
     torch.manual_seed(0)
     model = RomniStereo(base_channel=3, num_invdepth=16, iters=2, volume_generator=GENERATORS[generator],
-                        checkpoint_updates=mode == "checkpoint_updates",
-                        recompute_cheap=mode == "recompute_cheap").train()
+                        recompute=recompute).train()
     model.encoder.requires_grad_(False)
     preds = model(torch.randn(1, 4, 1, 32, 40), grids_with_edge_cases())
     sum(p.mean() for p in preds).backward()
@@ -434,8 +433,8 @@ def test_bf16_mode_runs_and_stays_close() -> None:
 
 def test_checkpointed_updates_give_the_same_gradients_and_statistics() -> None:
     torch.manual_seed(0)
-    a = RomniStereo(base_channel=4, num_invdepth=16, iters=2)
-    b = RomniStereo(base_channel=4, num_invdepth=16, iters=2, checkpoint_updates=True)
+    a = RomniStereo(base_channel=4, num_invdepth=16, iters=2, recompute="none")
+    b = RomniStereo(base_channel=4, num_invdepth=16, iters=2, recompute="all")
     b.load_state_dict(a.state_dict())
     imgs, grids = torch.randn(1, 4, 1, 32, 40), grids_with_edge_cases()
     la = sum(p.square().mean() for p in a(imgs, grids))
@@ -537,12 +536,12 @@ def test_bench_case_names_select_precision_and_memory_mode(tmp_path: Path) -> No
     assert _case_parts("train_step_C4_cheap") == ("train", 4, "fp32", "cheap")
     assert _case_parts("train_step_C8_lowmem") == ("train", 8, "fp32", "lowmem")
     assert _case_parts("train_step_C4_keepall") == ("train", 4, "fp32", "keepall")
+    assert _case_parts("train_step_C4_light") == ("train", 4, "fp32", "light")
     weights = tmp_path / "w.pth"
     write_weights(str(weights), 4, 16, None, 0)
-    models = {m: load_ours(str(weights), "fp32", m) for m in ("default", "cheap", "keepall", "lowmem")}
-    flags = {m: (model.recompute_cheap, model.checkpoint_updates) for m, model in models.items()}
-    assert flags == {"default": (False, False), "cheap": (True, False), "keepall": (False, False),
-                     "lowmem": (False, True)}
+    levels = {m: load_ours(str(weights), "fp32", m).recompute for m in ("default", "light", "cheap", "keepall",
+                                                                        "lowmem")}
+    assert levels == {"default": "light", "light": "light", "cheap": "cheap", "keepall": "none", "lowmem": "all"}
     with pytest.raises(ValueError, match="memory mode"):
         load_ours(str(weights), "fp32", "tiny")
 

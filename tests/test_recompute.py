@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from romnistereo.model import RomniStereo
-from romnistereo.model.recompute import CheapRecompute, cheap
+from romnistereo.model.recompute import CheapRecompute, _Recipe, cheap
 from test_model_fast import grids_with_edge_cases
 
 
@@ -97,15 +97,17 @@ def test_scope_is_plain_outside_grad_mode() -> None:
     assert cheap(None, torch.exp, torch.zeros(2)).tolist() == [1.0, 1.0]
 
 
-@pytest.mark.parametrize(("size", "precision"), [("small", "fp32"), ("fast-path", "fp32"), ("small", "bf16")])
-def test_model_recompute_gives_the_same_training_step(size: str, precision: str) -> None:
-    """RomniStereo with and without cheap recomputation (the extractor, the update block's cheap parts): the same
-    predictions, gradients (bit for bit) and BatchNorm statistics; at "fast-path" size the update block's Winograd
-    convs take part, and in bf16 mode the recomputation runs under autocast as the forward pass did."""
+@pytest.mark.parametrize(("size", "precision", "level"), [("small", "fp32", "cheap"), ("fast-path", "fp32", "cheap"),
+                                                         ("small", "bf16", "cheap"), ("fast-path", "fp32", "light")])
+def test_model_recompute_gives_the_same_training_step(size: str, precision: str, level: str) -> None:
+    """RomniStereo keeping every activation and recomputing the cheap ones (the extractor, the update block's cheap
+    parts): the same predictions, gradients (bit for bit) and BatchNorm statistics; at "fast-path" size the update
+    block's Winograd convs take part, and in bf16 mode the recomputation runs under autocast as the forward pass
+    did."""
     torch.manual_seed(0)
     kwargs = dict(base_channel=4, num_invdepth=16, iters=2, precision=precision)
-    a = RomniStereo(**kwargs, recompute_cheap=False)
-    b = RomniStereo(**kwargs, recompute_cheap=True)
+    a = RomniStereo(**kwargs, recompute="none")
+    b = RomniStereo(**kwargs, recompute=level)
     b.load_state_dict(a.state_dict())
     if size == "small":
         imgs, grids = torch.randn(1, 4, 1, 32, 40), grids_with_edge_cases()
@@ -126,13 +128,13 @@ def test_model_recompute_gives_the_same_training_step(size: str, precision: str)
 
 
 def test_model_recompute_keeps_no_extractor_activation() -> None:
-    """With ``recompute_cheap`` the training forward pass keeps none of the extractor's feature maps of the four
-    cameras (the extractor runs again in the backward pass); without it, every layer's are kept."""
+    """Recomputing ('light', the default) the training forward pass keeps none of the extractor's feature maps of
+    the four cameras (the extractor runs again in the backward pass); with 'none', every layer's are kept."""
     torch.manual_seed(0)
     imgs, grids = torch.randn(1, 4, 1, 32, 40), grids_with_edge_cases()
     kept = {}
-    for cheap_mode in (False, True):
-        model = RomniStereo(base_channel=4, num_invdepth=16, iters=1, recompute_cheap=cheap_mode)
+    for level in ("none", "light"):
+        model = RomniStereo(base_channel=4, num_invdepth=16, iters=1, recompute=level)
         shapes = []
 
         def pack(t: torch.Tensor, shapes: list = shapes) -> torch.Tensor:
@@ -141,8 +143,30 @@ def test_model_recompute_keeps_no_extractor_activation() -> None:
 
         with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
             model(imgs, grids)
-        kept[cheap_mode] = sum(s == (4, 4, 16, 20) for s in shapes)  # [cameras, C, H/2, W/2]
-    assert kept[False] >= 16 and kept[True] == 0
+        kept[level] = sum(s == (4, 4, 16, 20) for s in shapes)  # [cameras, C, H/2, W/2]
+    assert kept["none"] >= 16 and kept["light"] == 0
+
+
+@pytest.mark.parametrize("level", ["none", "light", "cheap"])
+def test_recompute_levels_recompute_their_parts(level: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """What a training step's backward pass recomputes in the update block, per level: 'light' the GRU input's
+    concatenation and the motion encoder's first layers; 'cheap' also the residual and mask heads' hidden layers;
+    'none' nothing. Each once per iteration."""
+    recomputed: list[str] = []
+    value = _Recipe.value
+
+    def recording(self: _Recipe) -> torch.Tensor:
+        if self._value is None:
+            recomputed.append(self.fn.__qualname__)
+        return value(self)
+
+    monkeypatch.setattr(_Recipe, "value", recording)
+    torch.manual_seed(0)
+    model = RomniStereo(base_channel=4, num_invdepth=16, iters=2, recompute=level)
+    sum(p.mean() for p in model(torch.randn(1, 4, 1, 32, 40), grids_with_edge_cases())).backward()
+    light = ["_cat_channels", "MotionEncoder._corr_layer", "MotionEncoder._index_layer"]
+    expected = {"none": [], "light": light, "cheap": [*light, "DepthHead._hidden", "MaskHead._hidden"]}[level]
+    assert sorted(recomputed) == sorted(expected * 2)
 
 
 def test_recomputation_runs_under_the_forward_autocast_state() -> None:

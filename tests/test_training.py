@@ -47,10 +47,10 @@ def test_a_few_steps_lower_the_loss(tiny_dataset: Callable[..., Path]) -> None:
     assert losses[-1] < 0.7 * losses[0], losses
 
 
-@pytest.mark.parametrize("mode", ["model.recompute_cheap=true", "model.checkpoint_updates=true"])
+@pytest.mark.parametrize("mode", ["model.recompute=none", "model.recompute=cheap", "model.recompute=all"])
 def test_memory_modes_give_the_default_training_step(tiny_dataset: Callable[..., Path], mode: str) -> None:
-    """Through the LightningModule at batch size 2 (8 fisheye images in the extractor), the recomputing modes give
-    the default mode's loss, gradients and BatchNorm statistics, bit for bit."""
+    """Through the LightningModule at batch size 2 (8 fisheye images in the extractor), every ``model.recompute``
+    level gives the default level's ('light') loss, gradients and BatchNorm statistics, bit for bit."""
     root = tiny_dataset().parent
     dm = OmniMVSDataModule(root, ["tiny"], ["tiny"], equirect_size=TINY_EQUI, num_invdepth=TINY_N, augment=False,
                            num_workers=0, batch_size=2)

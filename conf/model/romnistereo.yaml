@@ -23,5 +23,4 @@ mixed_precision: false       # CUDA fp16 autocast as the official code; no effec
 precision: fp32              # fp32 | bf16 (autocast convs/matmuls to bfloat16, CPU or CUDA; fast only with bf16 units)
 zero_beyond_last_plane: true # official context lookup quirk (zeros at/after the last plane); false = clamped
 seam_padding: zeros          # zeros (official) | circular (wrap the panorama's left/right seam)
-checkpoint_updates: false    # true: recompute activations in the backward pass (paper size C = 4: ~0.45x the official's training memory, ~30 % slower)
-recompute_cheap: false       # true: recompute the extractor and the update block's cheap activations in the backward pass (same gradients; paper size C = 4: 0.50x the official's training memory instead of 0.74-0.78x, ~4 % slower)
+recompute: light             # training memory: none | light | cheap | all (what the backward pass recomputes; same gradients; paper size C = 4: 0.75x | 0.57x | 0.49x | 0.45x the official's peak; all ~30 % slower)

@@ -166,21 +166,18 @@ def write_weights(path: str, base_channel: int, num_invdepth: int, weights: str 
     save_official_checkpoint(model, path)
 
 
-#: Training memory modes of a case name's suffix: none (the model's defaults), ``_cheap`` (``recompute_cheap``:
-#: recompute the cheap activations), ``_keepall`` (keep every activation, the default), ``_lowmem``
-#: (``checkpoint_updates``: recompute all).
-MEMORY_MODES = ("default", "cheap", "keepall", "lowmem")
+#: Training memory modes of a case name's suffix and the ``recompute`` level each one sets: none (the model's
+#: default level), ``_light``, ``_cheap``, ``_keepall`` (keep every activation) and ``_lowmem`` (recompute all).
+MEMORY_MODES = {"default": None, "light": "light", "cheap": "cheap", "keepall": "none", "lowmem": "all"}
 
 
 def load_ours(path: str, precision: str, memory: str = "default") -> Any:
     from romnistereo.model import build_model_from_checkpoint
 
     if memory not in MEMORY_MODES:
-        raise ValueError(f"memory mode must be one of {MEMORY_MODES}, got {memory!r}")
-    overrides: dict[str, Any] = {"checkpoint_updates": memory == "lowmem"}
-    if memory in ("cheap", "keepall"):
-        overrides["recompute_cheap"] = memory == "cheap"
-    return build_model_from_checkpoint(path, precision=precision, **overrides)
+        raise ValueError(f"memory mode must be one of {tuple(MEMORY_MODES)}, got {memory!r}")
+    level = MEMORY_MODES[memory]
+    return build_model_from_checkpoint(path, precision=precision, **({} if level is None else {"recompute": level}))
 
 
 def load_official(network: Any, path: str) -> Any:
@@ -407,7 +404,7 @@ def _case_parts(case: str) -> tuple[str, int, str, str]:
     kind = "train" if case.startswith("train_step") else "infer"
     c = next(int(p[1:]) for p in parts if p.startswith("C") and p[1:].isdigit())
     precision = "bf16" if "bf16" in parts else "fp32"
-    memory = next((m for m in MEMORY_MODES[1:] if m in parts), "default")
+    memory = next((m for m in MEMORY_MODES if m != "default" and m in parts), "default")
     return kind, c, precision, memory
 
 
@@ -893,7 +890,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference-repo", help="a checkout of HalleyJiang/RomniStereo to compare with (imported at run "
                    "time; needs pip install -e '.[bench]')")
     p.add_argument("--cases", default=DEFAULT_CASES, help=f"comma-separated (default: {DEFAULT_CASES}); any "
-                   "infer_C<c>[_bf16] and train_step_C<c>[_cheap|_keepall|_lowmem] works")
+                   "infer_C<c>[_bf16] and train_step_C<c>[_light|_cheap|_keepall|_lowmem] works")
     p.add_argument("--json", help="write the entries (one per case) to this file")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per implementation after warm-up (median)")
     p.add_argument("--warmup", type=int, default=1, help="untimed runs first")

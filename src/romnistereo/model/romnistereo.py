@@ -34,6 +34,9 @@ VolumeGeneratorSpec = VolumeGenerator | Callable[..., VolumeGenerator] | None
 ContextSpec = Literal["adaptive", "zero"] | ContextModule | Callable[..., ContextModule]
 Precision = Literal["fp32", "bf16"]
 PRECISIONS = ("fp32", "bf16")
+Recompute = Literal["none", "light", "cheap", "all"]
+#: Training-memory levels of ``RomniStereo(recompute=...)``, keeping the most first.
+RECOMPUTE_LEVELS = ("none", "light", "cheap", "all")
 #: Values (points x channels) per chunk of the fused sweep -> volume generation -> correlation pass
 #: (inference): large enough that per-op overheads vanish (measured best at 2^18-2^20), small enough that the
 #: chunk temporaries (the four gathered tables, the generator's intermediates) stay a few MB.
@@ -54,6 +57,21 @@ def _autocast(enabled: bool, device: torch.device) -> contextlib.AbstractContext
     if enabled and device.type == "cuda":
         return torch.autocast(device_type="cuda", dtype=torch.float16)
     return contextlib.nullcontext()
+
+
+def _recompute_level(recompute: str, checkpoint_updates: bool | None, recompute_cheap: bool | None) -> str:
+    """The ``recompute`` level, from the deprecated booleans where one is given (configs written before it)."""
+    for name, flag in (("checkpoint_updates", checkpoint_updates), ("recompute_cheap", recompute_cheap)):
+        if flag is not None and not isinstance(flag, bool):
+            raise TypeError(f"{name} must be true or false (config key model.{name}), got {flag!r}")
+    if checkpoint_updates is not None or recompute_cheap is not None:
+        recompute = "all" if checkpoint_updates else "cheap" if recompute_cheap else "none"
+        warnings.warn(f"model.checkpoint_updates and model.recompute_cheap are deprecated: use model.recompute="
+                      f"{recompute} instead (one of {', '.join(RECOMPUTE_LEVELS)})", DeprecationWarning, stacklevel=3)
+    if recompute not in RECOMPUTE_LEVELS:
+        raise ValueError(f"recompute (config key model.recompute) must be one of {', '.join(RECOMPUTE_LEVELS)}, "
+                         f"got {recompute!r}")
+    return recompute
 
 
 class RomniStereo(nn.Module):
@@ -86,17 +104,19 @@ class RomniStereo(nn.Module):
             depth accumulator) and the upsampling stay float32. Fast only where the hardware has bf16 units
             (CUDA, or a CPU with AVX512-BF16/AMX); elsewhere oneDNN emulates it slowly and a warning says so.
             Takes precedence over ``mixed_precision``.
-        checkpoint_updates: in training, recompute each recurrent iteration's update block, the volume stage and
-            the extractor during the backward pass instead of keeping their activations
-            (``torch.utils.checkpoint``; the BatchNorm statistics are still updated once a step): at paper size,
-            C = 4, peak memory 3.3 -> 2.0 GB (official: 3.7) for ~30 % more time per step (BENCHMARKS.md).
-        recompute_cheap: in training, keep no copy of the activations that are cheap to recompute, and recompute
-            them in the backward pass: the update block's input concatenation, the hidden layers of its residual
-            and mask heads and of its motion encoder's first convs (8 -> 128 3x3, 36 -> 64 1x1, 1 -> 64 7x7;
-            :mod:`romnistereo.model.recompute`), and the whole extractor (``torch.utils.checkpoint``; the
-            BatchNorm statistics are still updated once a step). The gradients are bit for bit the same; at paper
-            size, C = 4, peak memory 0.78x -> 0.50x the official code's for ~4 % more time per step
-            (BENCHMARKS.md). Ignored under ``checkpoint_updates``, which recomputes everything.
+        recompute: what a training step recomputes in its backward pass instead of keeping (the memory / time
+            trade-off; the gradients and BatchNorm statistics are bit for bit the same at every level):
+            'none' keeps every activation; 'light' (default) recomputes the whole extractor
+            (``torch.utils.checkpoint``; its BatchNorm statistics are still updated once a step), the update
+            block's input concatenation and its motion encoder's first layers (36 -> 64 1x1, 1 -> 64 7x7;
+            :mod:`romnistereo.model.recompute`); 'cheap' also the hidden layers of the residual and mask heads
+            (8 -> 128 3x3); 'all' each recurrent iteration's update block, the volume stage and the extractor.
+            Paper size, C = 4, peak memory against the official code's: none 0.75x, light 0.57x, cheap 0.49x,
+            all 0.45x; the time a step takes: light and cheap within a few percent of none, all ~30 % more
+            (BENCHMARKS.md, session 10).
+        checkpoint_updates, recompute_cheap: deprecated booleans (configs before ``recompute``): when given,
+            they set ``recompute`` to 'all' (``checkpoint_updates``), else 'cheap' or 'none'
+            (``recompute_cheap``), as they meant.
 
     Implementation notes (see BENCHMARKS.md for the measurements): for volume generators with a channels-last
     form (all three built-in ones) the sweep is a precomputed bilinear gather (:class:`SweepTable`, cached per
@@ -123,20 +143,17 @@ class RomniStereo(nn.Module):
         zero_beyond_last_plane: bool = True,
         seam_padding: SeamPadding = "zeros",
         precision: Precision = "fp32",
-        checkpoint_updates: bool = False,
-        recompute_cheap: bool = False,
+        recompute: Recompute = "light",
+        checkpoint_updates: bool | None = None,
+        recompute_cheap: bool | None = None,
     ) -> None:
         super().__init__()
         if seam_padding not in ("zeros", "circular"):
             raise ValueError(f"seam_padding must be 'zeros' or 'circular', got {seam_padding!r}")
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-        for name, flag in (("checkpoint_updates", checkpoint_updates), ("recompute_cheap", recompute_cheap)):
-            if not isinstance(flag, bool):
-                raise TypeError(f"{name} must be true or false (config key model.{name}), got {flag!r}")
         self.precision = precision
-        self.checkpoint_updates = checkpoint_updates
-        self.recompute_cheap = recompute_cheap
+        self.recompute = _recompute_level(recompute, checkpoint_updates, recompute_cheap)
         self._sweep_tables: OrderedDict[tuple, tuple[Tensor, int, SweepTable]] = OrderedDict()
         self._warned_bf16 = False
         self.base_channel = base_channel
@@ -215,14 +232,12 @@ class RomniStereo(nn.Module):
         factor = 2**self.num_downsample
         amp = self._autocast_factory(device)
 
-        # checkpoint_updates recomputes everything (its own saved-tensor hooks); otherwise recompute_cheap may apply.
-        training = torch.is_grad_enabled() and self.training
-        checkpointing = self.checkpoint_updates and training
-        recompute_cheap = self.recompute_cheap and not checkpointing
-        if training and (self.checkpoint_updates or self.recompute_cheap):
-            # Both modes recompute the extractor: its activations (16 maps of 4 cameras at half resolution) for one
-            # more extractor forward pass in the backward pass; paper size, C = 4, ~380 MB less peak memory for no
-            # measurable time against recomputing only its BatchNorm + ReLU outputs (BENCHMARKS.md, session 8).
+        # 'all' recomputes everything (checkpoint's own saved-tensor hooks); 'light' and 'cheap' parts of it.
+        level = self.recompute if torch.is_grad_enabled() and self.training else "none"
+        checkpointing = level == "all"
+        if level != "none":
+            # Every level but 'none' recomputes the extractor: its activations (16 maps of 4 cameras at half
+            # resolution; paper size, C = 4: ~360 MB) for one more extractor forward pass in the backward pass.
             feats = torch.utils.checkpoint.checkpoint(self._encode_recomputable(amp), imgs.flatten(0, 1),
                                                       use_reentrant=False)
         else:
@@ -276,9 +291,9 @@ class RomniStereo(nn.Module):
             skip_mask = test_mode and itr < iters - 1
             if checkpointing:
                 net, delta, up_mask = torch.utils.checkpoint.checkpoint(
-                    self._update, amp, net, inp, corr, index, skip_mask, False, use_reentrant=False)
+                    self._update, amp, net, inp, corr, index, skip_mask, "none", use_reentrant=False)
             else:
-                net, delta, up_mask = self._update(amp, net, inp, corr, index, skip_mask, recompute_cheap)
+                net, delta, up_mask = self._update(amp, net, inp, corr, index, skip_mask, level)
             net = net.float()
             index = index + delta.float()
             if up_mask is not None:
@@ -291,9 +306,9 @@ class RomniStereo(nn.Module):
         return predictions
 
     def _update(self, amp: Callable[[], contextlib.AbstractContextManager], net: Tensor, inp: Tensor, corr: Tensor,
-                index: Tensor, no_upsample: bool, recompute_cheap: bool) -> tuple[Tensor, Tensor, Tensor | None]:
+                index: Tensor, no_upsample: bool, recompute: str) -> tuple[Tensor, Tensor, Tensor | None]:
         with amp():
-            return self.update_block(net, inp, corr, index, no_upsample=no_upsample, recompute_cheap=recompute_cheap)
+            return self.update_block(net, inp, corr, index, no_upsample=no_upsample, recompute=recompute)
 
     # -- precision -------------------------------------------------------------------------------------------
 

@@ -195,21 +195,24 @@ class UpdateBlock(nn.Module):
 
     def forward(
         self, net: Tensor, inp: Tensor, corr: Tensor, index: Tensor, no_upsample: bool = False,
-        recompute_cheap: bool = False,
+        recompute: str = "none",
     ) -> tuple[Tensor, Tensor, Tensor | None]:
         """Args: net [B, 2C, h, w] hidden; inp [B, C, h, w] context; corr [B, levels*(2r+1), h, w];
-        index [B, 1, h, w] current estimate (half-sweep units); recompute_cheap: in grad mode, keep no copy of
-        the activations that are cheap to recompute (:mod:`romnistereo.model.recompute`; same gradients).
+        index [B, 1, h, w] current estimate (half-sweep units); recompute: in grad mode, what to recompute in the
+        backward pass instead of keeping (:mod:`romnistereo.model.recompute`; same gradients): 'light' the GRU's
+        input concatenation and the motion encoder's first layers, 'cheap' also the heads' hidden layers; any
+        other value ('none', or 'all', where the caller checkpoints the whole block) nothing.
 
         Returns (new hidden [B, 2C, h, w], delta index [B, 1, h, w], upsampling mask
         [B, 9*factor^2, h, w] scaled by 0.25, or None with ``no_upsample``).
         """
-        with CheapRecompute(recompute_cheap) as rc:
+        with CheapRecompute(recompute in ("light", "cheap")) as rc:
+            heads = rc if recompute == "cheap" else None
             motion = self.encoder.features(corr, index, rc)
             net = self.gru(net, [inp, *motion], rc)
             del motion  # 128 channels: not held through the heads (at paper size it was part of the inference peak)
-            delta = self.depth_head(net, rc)
+            delta = self.depth_head(net, heads)
             if no_upsample:
                 return net, delta, None
             # Scale the mask to balance gradients (RAFT).
-            return net, delta, 0.25 * self.mask(net, rc)
+            return net, delta, 0.25 * self.mask(net, heads)
