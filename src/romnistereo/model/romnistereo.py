@@ -111,8 +111,8 @@ class RomniStereo(nn.Module):
             block's input concatenation and its motion encoder's first layers (36 -> 64 1x1, 1 -> 64 7x7;
             :mod:`romnistereo.model.recompute`); 'cheap' also the hidden layers of the residual and mask heads
             (8 -> 128 3x3); 'all' each recurrent iteration's update block, the volume stage and the extractor.
-            Paper size, C = 4, peak memory against the official code's: none 0.75x, light 0.57x, cheap 0.49x,
-            all 0.45x; the time a step takes: light and cheap within a few percent of none, all ~30 % more
+            Paper size, C = 4, peak memory against the official code's: none 0.75x, light 0.56x, cheap 0.49x,
+            all 0.45x; the time a step takes: light and cheap ~3 % more than none (paired A/B), all ~30 % more
             (BENCHMARKS.md, session 10).
         checkpoint_updates, recompute_cheap: deprecated booleans (configs before ``recompute``): when given,
             they set ``recompute`` to 'all' (``checkpoint_updates``), else 'cheap' or 'none'
