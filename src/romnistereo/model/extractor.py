@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from romnistereo.model import clbatchnorm, fastconv
+from romnistereo.model import clbatchnorm, fastconv, smallconv
 
 
 class ConvBNReLU(nn.Module):
@@ -71,6 +71,9 @@ class ConvBNReLU(nn.Module):
 
     def _conv(self, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
         c = self.conv
+        if smallconv.supports(x, c):
+            # 4 -> 4 channels (C = 4), channels-last: the C kernels, 2-4x faster than oneDNN's there.
+            return smallconv.conv3x3(x, weight, bias, c.dilation[0])
         # Winograd (NNPACK) takes NCHW only; a channels-last input stays on oneDNN rather than pay a conversion.
         if self.winograd_eligible and x.is_contiguous():
             return fastconv.conv2d(x, weight, bias, c.padding)
@@ -129,8 +132,9 @@ class UnaryExtractor(nn.Module):
             return self._forward_cpu_inference(images)
         x = self.layers[0](images)
         if x.device.type == "cpu" and not fastconv.would_use_winograd(x, self.layers[1].conv.weight):
-            # Few channels (no Winograd): oneDNN's channels-last kernels, whose backward is ~1.5x faster there
-            # (4 -> 4 3x3 at 4 x 384x400, in a training step: 24 vs 39 ms), with clbatchnorm's BatchNorm.
+            # Few channels (no Winograd): channels-last, whose oneDNN backward is ~1.5x faster there (4 -> 4 3x3
+            # at 4 x 384x400, in a training step: 24 vs 39 ms), and which the C = 4 kernels (smallconv) and
+            # clbatchnorm's BatchNorm take.
             x = x.contiguous(memory_format=torch.channels_last)
         for i in range(1, 17, 2):
             x = self.layers[i + 1](self.layers[i](x), residual=x)

@@ -3,6 +3,7 @@
 from romnistereo.model.native.build import (
     CorrKernels,
     NativeBuildError,
+    SmallConvKernels,
     VolumeKernels,
     WinogradKernels,
     build_library,
@@ -11,10 +12,12 @@ from romnistereo.model.native.build import (
     run_parts,
     set_native,
     share,
+    smallconv_kernels,
     thread_pool,
     volume_kernels,
     winograd_kernels,
 )
 
-__all__ = ["CorrKernels", "NativeBuildError", "VolumeKernels", "WinogradKernels", "build_library", "corr_kernels",
-           "native_enabled", "run_parts", "set_native", "share", "thread_pool", "volume_kernels", "winograd_kernels"]
+__all__ = ["CorrKernels", "NativeBuildError", "SmallConvKernels", "VolumeKernels", "WinogradKernels", "build_library",
+           "corr_kernels", "native_enabled", "run_parts", "set_native", "share", "smallconv_kernels", "thread_pool",
+           "volume_kernels", "winograd_kernels"]

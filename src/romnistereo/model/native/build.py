@@ -153,6 +153,24 @@ def _load_volumes() -> VolumeKernels:
                                     ctypes.c_int, ptr, ptr, ptr))
 
 
+@dataclass(frozen=True)
+class SmallConvKernels:
+    """The 4 -> 4 channel 3x3 convs of ``smallconv.c``: forward (also the input gradient) and weight gradient."""
+
+    forward: ctypes._CFuncPtr
+    weight_grad: ctypes._CFuncPtr
+
+
+def _load_smallconv() -> SmallConvKernels | None:
+    lib = ctypes.CDLL(str(build_library("smallconv")))
+    if not _signature(lib.romni_smallconv_vectorised, ctypes.c_int)():
+        # The scalar build is slower than oneDNN: not worth calling.
+        return None
+    long_, ptr = ctypes.c_long, ctypes.c_void_p
+    return SmallConvKernels(_signature(lib.romni_smallconv_forward, None, ptr, ptr, ptr, *[long_] * 6, ptr),
+                            _signature(lib.romni_smallconv_weight_grad, None, ptr, ptr, *[long_] * 6, ptr))
+
+
 _loaded: dict[str, object] = {}
 
 
@@ -180,6 +198,12 @@ def winograd_kernels() -> WinogradKernels | None:
 def volume_kernels() -> VolumeKernels | None:
     """The blend backward kernel, built and loaded on the first call (``None``: use the torch path)."""
     return _kernels("volumes", _load_volumes)  # type: ignore[return-value]
+
+
+def smallconv_kernels() -> SmallConvKernels | None:
+    """The 4-channel 3x3 conv kernels, built and loaded on the first call (``None``: no AVX2 + FMA build, or
+    switched off or impossible; use oneDNN)."""
+    return _kernels("smallconv", _load_smallconv)  # type: ignore[return-value]
 
 
 def corr_kernels() -> CorrKernels | None:
