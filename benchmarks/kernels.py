@@ -5,9 +5,9 @@
 Prints, for this machine: conv rates of the update block's shapes (oneDNN NCHW / NHWC, NNPACK Winograd, bf16),
 the single-output head conv and its 1x1 + shifted-sum form, weight-gradient rates (NCHW vs NHWC, batch 1 vs 12), the
 Winograd weight gradient with its tile transforms in torch ops and in C (romnistereo.model.native), the correlation
-lookup in torch ops and in C, the extractor's 32-channel conv (NCHW vs NHWC), the bilinear gather (grid_sample vs
-embedding_bag, by table width) and the copy bandwidth. Minimum of several runs of process CPU time (robust on a
-shared machine).
+lookup in torch ops and in C, the extractor's 32-channel conv (NCHW vs NHWC) and its 4-channel conv (oneDNN vs
+C), the bilinear gather (grid_sample vs embedding_bag, by table width) and the copy bandwidth. Minimum of several
+runs of process CPU time (robust on a shared machine).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import time
 import torch
 import torch.nn.functional as F
 
-from romnistereo.model import fastconv, native
+from romnistereo.model import fastconv, native, smallconv
 from romnistereo.model.corr import CorrPyramid
 from romnistereo.model.fastconv import single_output_conv2d
 
@@ -100,6 +100,21 @@ def main() -> None:
             native.set_native(on)
             row.append(best(lambda: pyramid(index), 5))
         print("  " + " / ".join(f"{1e3 * t:.2f}" for t in row))
+    print("\nextractor 4 -> 4 3x3 on 4 x 384x400 channels-last (ms; oneDNN / C kernels, romnistereo.model.smallconv):")
+    if native.smallconv_kernels() is None:
+        print("  no AVX2 + FMA build of the kernels here")
+    else:
+        x = torch.randn(4, 4, 384, 400).contiguous(memory_format=torch.channels_last).requires_grad_()
+        w, b = torch.randn(4, 4, 3, 3, requires_grad=True), torch.randn(4, requires_grad=True)
+        for d in (1, 4):
+            with torch.no_grad():
+                fwd = [best(lambda: F.conv2d(x, w, b, 1, d, d)), best(lambda: smallconv.conv3x3(x, w, b, d))]
+            g = torch.randn(4, 4, 384, 400).contiguous(memory_format=torch.channels_last)
+            bwd = []
+            for out in (F.conv2d(x, w, b, 1, d, d), smallconv.conv3x3(x, w, b, d)):
+                bwd.append(best(lambda: torch.autograd.grad(out, (x, w, b), g, retain_graph=True)))  # noqa: B023
+            print(f"  dilation {d}: forward {1e3 * fwd[0]:.1f} / {1e3 * fwd[1]:.1f}, backward (input, weight and bias "
+                  f"gradients) {1e3 * bwd[0]:.1f} / {1e3 * bwd[1]:.1f}")
     print("\nbilinear gather of 2.46 M sphere points from a 386x402 table (ns per point):")
     with torch.no_grad():
         P, rows = 80 * 320 * 96, 386 * 402
