@@ -26,14 +26,15 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 
 from romnistereo.apps import bench  # noqa: E402
-from romnistereo.model import extractor, fastconv, native, smallconv  # noqa: E402
+from romnistereo.model import fastconv, native, smallconv  # noqa: E402
 
 
 def _switches() -> dict[str, Callable[[bool], None]]:
     supports = smallconv.supports
 
     def small(on: bool) -> None:
-        extractor.smallconv.supports = supports if on else (lambda x, conv: False)
+        # The extractor asks smallconv.supports() for each layer: refusing every layer leaves it on oneDNN.
+        smallconv.supports = supports if on else (lambda x, conv: False)
 
     return {"smallconv": small, "native": native.set_native, "fastconv": fastconv.set_fast_conv}
 

@@ -219,16 +219,21 @@ def _tile_products_torch(x: Tensor, grad: Tensor, padding: tuple[int, int], a: T
         m.baddbmm_(u.permute(1, 0, 2), v.permute(1, 2, 0))  # [64, O, I]
 
 
-def _fast_allowed(x: Tensor, weight: Tensor) -> bool:
+def cpu_float32_allowed(x: Tensor, weight: Tensor) -> bool:
+    """Whether a CPU fast path may run a conv of ``weight`` on ``x`` at all: float32 [B, C, H, W] input and
+    weight on the CPU, no autocast to a lower precision, the fast paths on (whatever the size)."""
     return (
         x.device.type == "cpu"
         and x.dtype == torch.float32
         and weight.dtype == torch.float32
         and x.dim() == 4
-        and x.shape[0] * x.shape[-1] * x.shape[-2] >= MIN_PIXELS
         and not (torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") != torch.float32)
         and _state["enabled"]
     )
+
+
+def _fast_allowed(x: Tensor, weight: Tensor) -> bool:
+    return cpu_float32_allowed(x, weight) and x.shape[0] * x.shape[-1] * x.shape[-2] >= MIN_PIXELS
 
 
 def _nnpack(x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, int]) -> Tensor:

@@ -27,10 +27,8 @@ def supports(x: Tensor, conv: nn.Conv2d) -> bool:
     """Whether :func:`conv3x3` runs ``conv`` on ``x`` [N, 4, H, W] (channels-last float32 on the CPU)."""
     return (conv.in_channels == CHANNELS and conv.out_channels == CHANNELS and conv.kernel_size == (3, 3)
             and conv.stride == (1, 1) and conv.groups == 1 and conv.dilation[0] == conv.dilation[1]
-            and conv.padding == conv.dilation and x.device.type == "cpu" and x.dtype == torch.float32
-            and x.dim() == 4 and x.is_contiguous(memory_format=torch.channels_last)
-            and not (torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") != torch.float32)
-            and fastconv.fast_conv_enabled() and native.smallconv_kernels() is not None)
+            and conv.padding == conv.dilation and fastconv.cpu_float32_allowed(x, conv.weight)
+            and x.is_contiguous(memory_format=torch.channels_last) and native.smallconv_kernels() is not None)
 
 
 def _taps(weight: Tensor) -> Tensor:
