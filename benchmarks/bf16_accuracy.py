@@ -33,7 +33,8 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 from romnistereo.data.datamodule import SyntheticDataModule
 from romnistereo.metrics import OmniMVSMetrics
-from romnistereo.model import RomniStereo, build_model_from_checkpoint, fastconv
+from romnistereo.accel import fastconv
+from romnistereo.model import RomniStereo, build_model_from_checkpoint
 
 #: Issue 6's bound on how far bf16 may move the test metrics (MAE and >1, both in % of N).
 MAE_TARGET, GT1_TARGET = 0.02, 0.2

@@ -4,7 +4,7 @@
 
 Prints, for this machine: conv rates of the update block's shapes (oneDNN NCHW / NHWC, NNPACK Winograd, bf16),
 the single-output head conv and its 1x1 + shifted-sum form, weight-gradient rates (NCHW vs NHWC, batch 1 vs 12), the
-Winograd weight gradient with its tile transforms in torch ops and in C (romnistereo.model.native), the correlation
+Winograd weight gradient with its tile transforms in torch ops and in C (romnistereo.accel.native), the correlation
 lookup in torch ops and in C, the extractor's 32-channel conv (NCHW vs NHWC) and its 4-channel conv (oneDNN vs
 C), the bilinear gather (grid_sample vs embedding_bag, by table width) and the copy bandwidth. Minimum of several
 runs of process CPU time (robust on a shared machine).
@@ -18,9 +18,9 @@ import time
 import torch
 import torch.nn.functional as F
 
-from romnistereo.model import fastconv, native, smallconv
+from romnistereo.accel import fastconv, native, smallconv
 from romnistereo.model.corr import CorrPyramid
-from romnistereo.model.fastconv import single_output_conv2d
+from romnistereo.accel.fastconv import single_output_conv2d
 
 
 def best(fn, n: int = 5) -> float:  # noqa: ANN001
@@ -100,7 +100,7 @@ def main() -> None:
             native.set_native(on)
             row.append(best(lambda: pyramid(index), 5))
         print("  " + " / ".join(f"{1e3 * t:.2f}" for t in row))
-    print("\nextractor 4 -> 4 3x3 on 4 x 384x400 channels-last (ms; oneDNN / C kernels, romnistereo.model.smallconv):")
+    print("\nextractor 4 -> 4 3x3 on 4 x 384x400 channels-last (ms; oneDNN / C kernels, romnistereo.accel.smallconv):")
     if native.smallconv_kernels() is None:
         print("  no AVX2 + FMA build of the kernels here")
     else:

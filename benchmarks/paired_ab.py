@@ -26,7 +26,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 
 from romnistereo.apps import bench  # noqa: E402
-from romnistereo.model import fastconv, native, smallconv  # noqa: E402
+from romnistereo.accel import fastconv, native, smallconv  # noqa: E402
 
 
 def _switches() -> dict[str, Callable[[bool], None]]:

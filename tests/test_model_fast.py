@@ -18,10 +18,11 @@ import torch
 import torch.nn.functional as F
 from conftest import GENERATORS
 
-from romnistereo.model import CorrPyramid, RomniStereo, fastconv, native
+from romnistereo.accel import fastconv, native
+from romnistereo.model import CorrPyramid, RomniStereo
 from romnistereo.model.context import sample_depth_linear
 from romnistereo.model.generators import OppositeAdaptive
-from romnistereo.model.gradbank import GradientBank
+from romnistereo.accel.gradbank import GradientBank
 from romnistereo.model.sweep import SweepTable, spherical_sweep
 
 

@@ -12,6 +12,7 @@ from conftest import GENERATORS
 from test_model_fast import graph_nodes
 from torch import nn
 
+from romnistereo.accel import clbatchnorm
 from romnistereo.model import (
     AdaptiveContext,
     AllWeighting,
@@ -25,7 +26,6 @@ from romnistereo.model import (
     convex_upsample,
     sample_depth_linear,
     sequence_loss,
-    clbatchnorm,
     spherical_sweep,
 )
 

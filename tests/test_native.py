@@ -1,4 +1,4 @@
-"""The C kernels of romnistereo.model.native: the build (cache, errors, fallback) and the Winograd tile layouts."""
+"""The C kernels of romnistereo.accel.native: the build (cache, errors, fallback) and the Winograd tile layouts."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from romnistereo.model import fastconv, native
+from romnistereo.accel import fastconv, native
 from romnistereo.model.corr import CorrPyramid
-from romnistereo.model.native import build
+from romnistereo.accel.native import build
 
 needs_cc = pytest.mark.skipif(shutil.which(os.environ.get("CC") or "cc") is None, reason="no C compiler")
 

@@ -11,8 +11,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from romnistereo.model import UnaryExtractor, fastconv, native, smallconv
-from romnistereo.model.native import build
+from romnistereo.accel import fastconv, native, smallconv
+from romnistereo.model import UnaryExtractor
+from romnistereo.accel.native import build
 
 
 @pytest.fixture

@@ -252,7 +252,8 @@ def instrument_ours(t: StageTimer, model: Any) -> None:
     kernels of both passes and the fused volume pass's backward: a training step's time by wall clock, which
     ``torch.profiler`` overstates for code of many small ops."""
     import romnistereo.model.romnistereo as romni
-    from romnistereo.model import fastconv, generators
+    from romnistereo.accel import fastconv
+    from romnistereo.model import generators
     from romnistereo.model.corr import CorrPyramid
 
     t.attr(model.encoder, "forward", "encoder")

@@ -17,7 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from romnistereo.model.extractor import ConvBNReLU
-from romnistereo.model.gradbank import GradientBank
+from romnistereo.accel.gradbank import GradientBank
 
 
 def sample_depth_linear(

@@ -8,8 +8,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from romnistereo.model import native
-from romnistereo.model.gradbank import GradientBank
+from romnistereo.accel import native
+from romnistereo.accel.gradbank import GradientBank
 
 
 def _taps(pos: Tensor, consts: tuple[Tensor, Tensor, Tensor, Tensor]) -> tuple[Tensor, Tensor]:
@@ -127,7 +127,7 @@ class CorrPyramid:
             starts.append(start + 1)  # first real plane of the level (after its leading zero plane)
             start += size + 2
         self.pyramid: list[Tensor] = [self.flat[..., s : s + n] for s, n in zip(starts, self.sizes)]
-        # Training: the 12 lookups' gradients go into one buffer (see romnistereo.model.gradbank).
+        # Training: the 12 lookups' gradients go into one buffer (see romnistereo.accel.gradbank).
         self._bank = GradientBank(self.flat)
         self._starts = starts
         self._tables = (torch.tensor(starts), torch.tensor(self.sizes))  # int64, for the C lookup

@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from romnistereo.model import clbatchnorm, fastconv, smallconv
+from romnistereo.accel import clbatchnorm, fastconv, smallconv
 
 
 class ConvBNReLU(nn.Module):

@@ -18,7 +18,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
-from romnistereo.model import native
+from romnistereo.accel import native
 from romnistereo.model.sweep import NUM_CAMERAS, SweepTable
 
 FRONT, RIGHT, BACK, LEFT = 0, 1, 2, 3

@@ -25,7 +25,7 @@ from romnistereo.model.context import AdaptiveContext, ContextModule, ZeroContex
 from romnistereo.model.corr import CorrPyramid
 from romnistereo.model.extractor import UnaryExtractor
 from romnistereo.model.generators import OppositeAdaptive, VolumeGenerator
-from romnistereo.model.gradbank import GradientBank
+from romnistereo.accel.gradbank import GradientBank
 from romnistereo.model.sweep import NUM_CAMERAS, SweepTable, spherical_sweep, sweep_gather
 from romnistereo.model.update import SeamPadding, UpdateBlock
 from romnistereo.model.upsample import convex_upsample
@@ -124,7 +124,7 @@ class RomniStereo(nn.Module):
     volume generation and the correlation run fused in small chunks, so the four spherical volumes and the
     target volume are never stored, and so they do in training for generators with a fused training form
     (:meth:`VolumeGenerator.training_volumes`: opposite adaptive weighting); the update block's 3x3 convs use
-    Winograd (NNPACK) on CPU (:mod:`romnistereo.model.fastconv`).
+    Winograd (NNPACK) on CPU (:mod:`romnistereo.accel.fastconv`).
     """
 
     def __init__(
@@ -268,7 +268,7 @@ class RomniStereo(nn.Module):
             del target
         del feats
 
-        # Training: the context reads' gradients (first plane, lookups) go into one buffer (romnistereo.model.gradbank).
+        # Training: the context reads' gradients (first plane, lookups) go into one buffer (romnistereo.accel.gradbank).
         bank = None
         if fused and isinstance(self.context, AdaptiveContext) and reference.requires_grad:
             bank = GradientBank(reference)

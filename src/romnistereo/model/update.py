@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from romnistereo.model import fastconv
+from romnistereo.accel import fastconv
 from romnistereo.model.recompute import CheapRecompute, cheap
 
 SeamPadding = Literal["zeros", "circular"]

@@ -1,5 +1,5 @@
 /* 3x3 convolutions of 4 channels to 4 channels, channels-last, "same" padding (= the dilation), stride 1: the
- * extractor's 17 layers at C = 4 (romnistereo.model.smallconv). oneDNN runs them at ~2 GB/s (4 x 384x400 px:
+ * extractor's 17 layers at C = 4 (romnistereo.accel.smallconv). oneDNN runs them at ~2 GB/s (4 x 384x400 px:
  * 9.6 ms forward, 22 ms backward on the 2-core test machine), far from the memory or FMA bound, because its
  * kernels vectorise over channels and 4 channels fill half a vector.
  *

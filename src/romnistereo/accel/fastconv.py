@@ -16,7 +16,7 @@ is switched off for the process with a warning), is ``F.conv2d``. Gradients: the
 Winograd conv (of the output gradient with the flipped, transposed kernel); the weight gradient of a conv with
 at least :data:`WINOGRAD_WGRAD_MIN_CHANNELS` inputs and outputs is a Winograd F(3x3, 6x6) product
 (:func:`winograd_weight_grad`, 1.4-1.9x faster than oneDNN's there; its tile transforms are C kernels, see
-:mod:`romnistereo.model.native`, ``ROMNI_NATIVE=0`` for torch ops), other weight gradients and the bias gradient
+:mod:`romnistereo.accel.native`, ``ROMNI_NATIVE=0`` for torch ops), other weight gradients and the bias gradient
 come from PyTorch's ``convolution_backward``. The backward of a 1x1 conv is two matrix products
 (:class:`_PointwiseConv`); a conv of one input channel (any stride) gets an im2col weight gradient.
 """
@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from romnistereo.model import native
+from romnistereo.accel import native
 
 _state = {"enabled": os.environ.get("ROMNI_FAST_CONV", "1").lower() not in ("0", "false", "off", "no"),
           "ready": None}
@@ -151,7 +151,7 @@ def winograd_weight_grad(x: Tensor, grad: Tensor, padding: tuple[int, int]) -> T
     (X: the 8x8 input tile under a 6x6 output tile): the tile transforms are separable products, the sum over
     tiles is a batched product per transform point (64 GEMMs [O, tiles] x [tiles, I], accumulated over chunks of
     :data:`WINOGRAD_WGRAD_TILE_ROWS` tile rows): ~5x fewer multiplications than the direct sum. The transforms are
-    the C kernels of :mod:`romnistereo.model.native` where they load (float32 CPU), else torch ops. Rounding:
+    the C kernels of :mod:`romnistereo.accel.native` where they load (float32 CPU), else torch ops. Rounding:
     relative error ~1e-5 of the gradient's scale (fp32)."""
     o, i = grad.shape[1], x.shape[1]
     a, bt, kg = _winograd_transforms(x.dtype, x.device)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from romnistereo.model import fastconv, native
+from romnistereo.accel import fastconv, native
 
 #: The one channel count the kernels take (in and out).
 CHANNELS = 4

@@ -1,6 +1,6 @@
 """Small C kernels for CPU hot spots that no library covers, built on first use (see :mod:`.build`)."""
 
-from romnistereo.model.native.build import (
+from romnistereo.accel.native.build import (
     CorrKernels,
     NativeBuildError,
     SmallConvKernels,

@@ -1,0 +1,1 @@
+"""Optional speed paths for the reference network in :mod:`romnistereo.model`."""
