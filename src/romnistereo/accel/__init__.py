@@ -1,1 +1,12 @@
-"""Optional speed paths for the reference network in :mod:`romnistereo.model`."""
+"""Optional speed paths for the reference network in :mod:`romnistereo.model`, applied from outside it.
+
+    from romnistereo.accel import accelerate
+    applied = accelerate(model, backend="auto", device=torch.device("cpu"))   # -> list of acceleration names
+
+``backend='reference'`` applies none (and undoes earlier ones); ``'auto'`` every registered acceleration that
+supports the device and dtype. The network's code in :mod:`romnistereo.model` never imports this package.
+"""
+
+from romnistereo.accel.registry import BACKENDS, Acceleration, accelerate, applied_accelerations, registered
+
+__all__ = ["BACKENDS", "Acceleration", "accelerate", "applied_accelerations", "registered"]
