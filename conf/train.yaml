@@ -9,7 +9,7 @@ defaults:
   - trainer: cpu
   - logger: wandb
   - callbacks: default
-  - variant: full          # ablation row of Tab. IV (conf/variant/); saved as the key `variant`
+  - variant: full          # ablation row of Table III (conf/variant/); saved as the key `variant`
   - experiment: main       # the main job (conf/experiment/main.yaml); experiment=pretrain|finetune|... replaces it
   - profile: real          # real | synthetic: one switch to CPU-sized synthetic data (conf/profile/)
 

@@ -1,4 +1,4 @@
-# Paper Tab. IV (ablation): the five variants at C = 4, trained on OmniThings for 30 epochs (the pretrain recipe),
+# Paper Table III (ablation): the five variants at C = 4, trained on OmniThings for 30 epochs (the pretrain recipe),
 # tested on OmniThings, OmniHouse and Sunny. Five jobs, one per variant (conf/variant/).
 #   romni-train -m --config-dir sweeps --config-name ablation                      # real data (paths.data_root)
 #   romni-train -m --config-dir sweeps --config-name ablation profile=synthetic    # CPU-sized, synthetic presets

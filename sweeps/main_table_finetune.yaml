@@ -1,5 +1,5 @@
-# Paper Tab. V, stage 2 of 2: fine-tune each C of main_table_pretrain on OmniHouse + Sunny for 15 epochs
-# (weights only, fresh schedule), tested on all five datasets. Run after main_table_pretrain has finished:
+# Paper Table IV (main comparison), stage 2 of 2: fine-tune each C of main_table_pretrain on OmniHouse + Sunny for
+# 15 epochs (weights only, fresh schedule), tested on all five datasets. Run after main_table_pretrain has finished:
 #   romni-train -m --config-dir sweeps --config-name main_table_finetune [profile=synthetic]
 # Every job starts from the newest finished run of main_table_pretrain_C<its C> (latest:<task>); a job whose parent
 # does not exist (yet) stops at once with a RunFolderError naming the task, never a silent fresh start.

@@ -1,5 +1,5 @@
-# Paper Tab. V, stage 1 of 2: the full model at C in {4, 8, 32, 64}, trained on OmniThings for 30 epochs,
-# tested on all five datasets. Run this sweep first, then main_table_finetune (which starts from these runs).
+# Paper Table IV (main comparison), stage 1 of 2: the full model at C in {4, 8, 32, 64}, trained on OmniThings for
+# 30 epochs, tested on all five datasets. Run this sweep first, then main_table_finetune (which starts from these runs).
 #   romni-train -m --config-dir sweeps --config-name main_table_pretrain [profile=synthetic]
 # One task per C (main_table_pretrain_C<C>) so that a finetune job finds its parent by latest:<task>.
 defaults:

@@ -4,11 +4,10 @@
 # on the synthetic OmniThings, OmniHouse and Sunny test sets. Any other experiment= replaces this one.
 #
 # CPU-sized: the synthetic presets at 1/8 of the urban rig (96x100 fisheyes -> 32x128 panorama, N = 32) and 6
-# recurrent iterations, so ~1050-1200 steps fit into 6.5 minutes. At the 1/4 default size (64x256, N = 64, 12 iterations)
-# only ~250 steps fit and the model stays at the constant predictor's error. C = 8 rather than the smallest C = 4:
-# fewer steps fit (~2.5 vs ~3.2 a second) but its 8-channel features learn to match sooner (OmniThings MAE 0.44
-# vs 0.53 of the constant predictor in this budget, at lr 2e-3). What was tried and measured is in the README
-# ("The main job").
+# recurrent iterations, so that enough steps fit into 6.5 minutes for the model to learn to match; at the 1/4 default
+# size (64x256, N = 64, 12 iterations) too few steps fit and the model stays at the constant predictor's error.
+# C = 8 rather than the smallest C = 4: fewer steps a second, but its 8-channel features learn to match sooner
+# within this budget. The result: README, "Current results".
 defaults:
   - override /data: synthetic_main   # 1/8 size (conf/data/synthetic_main.yaml); data=NAME replaces it
 task_name: train
@@ -16,13 +15,11 @@ model:
   base_channel: 8
   iters: 6                   # train and test: a model trained with 6 iterations diverges when run for 12
 module:
-  # Measured for this budget (C = 8, generator 1.3): 1e-3 learns to match late (0.74 of the constant predictor),
-  # 1.4e-3 best (0.42), 2e-3 0.44-0.48, 3e-3 never (1.26).
+  # For this budget: a lower rate starts to match too late in the 6.5 minutes, a much higher one may never.
   lr: 1.4e-3
 trainer:
-  # Training ends by time, not by epochs: the one-cycle schedule is laid out over 100 epochs so the rate stays
-  # near its peak for the ~14 epochs that fit; annealing it over those epochs measured worse (MAE 24.0 vs 18.1 with
-  # generator 1.2).
+  # Training ends by time, not by epochs: the one-cycle schedule is laid out over 100 epochs so that the rate stays
+  # near its peak for the epochs that fit (annealing it within them trains less far in this budget).
   max_epochs: 100
   max_time: "00:00:06:30"   # + ~50 s rendering on first use + ~20 s testing
   val_check_interval: null

@@ -1,5 +1,5 @@
 # @package _global_
-# Ablation row 3 (paper Tab. IV): opposite adaptive weighting without the image-coordinate grid embedding.
+# Ablation row 3 (paper Table III): opposite adaptive weighting without the image-coordinate grid embedding.
 defaults:
   - override /model/volume_generator: opposite_adaptive
 variant: no_grid_embedding

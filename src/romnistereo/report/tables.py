@@ -1,4 +1,4 @@
-"""The paper's two tables (Tab. IV ablation, Tab. V main) filled with our runs, beside the paper's numbers.
+"""The paper's two tables (Table III ablation, Table IV main comparison) filled with our runs, beside its numbers.
 
 Rows are identified from the run configs (variant, C = ``model.base_channel``, stage); a cell's value is the mean
 over the finished runs of that row (seeds), with their count. The paper's numbers ship with the package
@@ -25,7 +25,7 @@ DATASET_TITLES = {"omnithings": "OmniThings", "omnihouse": "OmniHouse", "sunny":
 MAIN_METRICS = (">1", ">3", ">5", "MAE", "RMS")
 ABLATION_DATASETS = ("omnithings", "omnihouse", "sunny")
 ABLATION_METRICS = (">1", "MAE")
-#: conf/variant name -> the row title of Tab. IV, in the paper's order.
+#: conf/variant name -> the row title of Table III, in the paper's order.
 VARIANTS = (("interleaving", "opposite interleaving"), ("all_weighting", "all-weighting"),
             ("no_grid_embedding", "w/o grid embedding"), ("zero_context", "w/o adaptive context"),
             ("full", "full model"))
@@ -191,7 +191,7 @@ def _fill(row: Row, runs: Sequence[RunRecord]) -> None:
 
 
 def build_ablation(runs: Sequence[RunRecord], paper: Mapping[tuple[str, str, str, str], float]) -> Table:
-    """Tab. IV: the five variants (C = 4, pretrained on OmniThings) x {OmniThings, OmniHouse, Sunny} x {>1, MAE}."""
+    """Table III: the five variants (C = 4, pretrained on OmniThings) x {OmniThings, OmniHouse, Sunny} x {>1, MAE}."""
     columns = [(d, m) for d in ABLATION_DATASETS for m in ABLATION_METRICS]
     mine = [r for r in runs if table_of(r) == ABLATION]
     rows = []
@@ -200,7 +200,7 @@ def build_ablation(runs: Sequence[RunRecord], paper: Mapping[tuple[str, str, str
                   Runtime())
         _fill(row, [r for r in mine if r.variant == key])
         rows.append(row)
-    table = Table(ABLATION, "Ablation study (Tab. IV): C = 4, trained on OmniThings", columns, rows)
+    table = Table(ABLATION, "Ablation study (Table III): C = 4, trained on OmniThings", columns, rows)
     strays = [r for r in mine if r.variant not in dict(VARIANTS)]
     table.warnings += [f"ablation table: {r.path}: variant {r.variant!r} is none of its rows; left out"
                        for r in strays]
@@ -210,7 +210,7 @@ def build_ablation(runs: Sequence[RunRecord], paper: Mapping[tuple[str, str, str
 
 
 def build_main(runs: Sequence[RunRecord], paper: Mapping[tuple[str, str, str, str], float]) -> Table:
-    """Tab. V: RomniStereo_C (C = 4, 8, 32, 64), pretrained and fine-tuned, on five datasets x five metrics."""
+    """Table IV: RomniStereo_C (C = 4, 8, 32, 64), pretrained and fine-tuned, on five datasets x five metrics."""
     columns = [(d, m) for d in DATASETS for m in MAIN_METRICS]
     mine = [r for r in runs if table_of(r) == MAIN]
     rows, sections = [], {}
@@ -224,7 +224,7 @@ def build_main(runs: Sequence[RunRecord], paper: Mapping[tuple[str, str, str, st
             rows.append(row)
         sections[f"C{CHANNELS[0]}-{stage}"] = ("Trained on OmniThings only" if stage == "pretrain"
                                                else "Finetuned on OmniHouse and Sunny")
-    table = Table(MAIN, "Quantitative comparison (Tab. V): RomniStereo_C", columns, rows, sections=sections)
+    table = Table(MAIN, "Quantitative comparison (Table IV): RomniStereo_C", columns, rows, sections=sections)
     strays = [r for r in mine if r.base_channel not in CHANNELS or r.stage not in STAGES or r.variant != "full"]
     table.warnings += [f"main table: {r.path}: {r.label} is none of its rows; left out" for r in strays]
     # Within a stage everything but C must agree; across stages also what the stage implies may differ.
