@@ -24,6 +24,7 @@ device: null
 overwrite: false
 seed: 0               # the data configs reference ${seed} (augmentation only; nothing is augmented here)
 model:
+  backend: auto       # auto: the accelerations of romnistereo.accel for the device | reference: the plain network
   iters: null         # null: the checkpoint's evaluation iterations
 data:
   equirect_size: null # null: the checkpoint's

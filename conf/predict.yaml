@@ -22,6 +22,7 @@ device: null          # null: CUDA when available, else CPU
 overwrite: false      # replace existing output files
 max_depth: 50.0       # point-cloud points nearer than this (m), as the official writePointCloud
 model:
+  backend: auto       # auto: the accelerations of romnistereo.accel for the device | reference: the plain network
   iters: null         # null: the checkpoint's evaluation iterations
 data:
   equirect_size: null # null: the checkpoint's (160x640 for official .pth)

@@ -1,5 +1,5 @@
 # The RomniStereo network (romnistereo.model.RomniStereo). Build with hydra.utils.instantiate(cfg.model).
-# Paper ablation rows (Tab. IV), as command-line overrides of this default (= row 5, the full model):
+# Paper ablation rows (Table III), as command-line overrides of this default (= row 5, the full model):
 #   1 opposite interleaving:  model/volume_generator=interleaving
 #   2 all-weighting:          model/volume_generator=all_weighting
 #   3 w/o grid embedding:     model.volume_generator.grid_embedding=false
@@ -23,4 +23,5 @@ mixed_precision: false       # CUDA fp16 autocast as the official code; no effec
 precision: fp32              # fp32 | bf16 (autocast convs/matmuls to bfloat16, CPU or CUDA; fast only with bf16 units)
 zero_beyond_last_plane: true # official context lookup quirk (zeros at/after the last plane); false = clamped
 seam_padding: zeros          # zeros (official) | circular (wrap the panorama's left/right seam)
-recompute: light             # training memory: none | light | cheap | all (what the backward pass recomputes; same gradients; paper size C = 4: 0.75x | 0.57x | 0.49x | 0.45x the official's peak; all ~30 % slower)
+recompute: light             # training memory: none | light | cheap | all (what the backward pass recomputes; same gradients; memory and speed of each: BENCHMARKS.md)
+backend: auto               # auto: apply every acceleration of romnistereo.accel that supports the device and dtype | reference: the plain network of romnistereo.model

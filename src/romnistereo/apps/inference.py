@@ -26,6 +26,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 from torch import nn
 
+from romnistereo.accel import BACKENDS, accelerate
 from romnistereo.apps.common import RunFolderError, resolve_checkpoint
 from romnistereo.data.io import DataFileError
 from romnistereo.data.omnimvs import OmniMVSOptions
@@ -137,7 +138,7 @@ def _load_lightning(path: Path, device: torch.device) -> tuple[nn.Module, Infere
             f"{path}: the checkpoint's hyper-parameters hold no network config ('net' with '_target_'); "
             "it was not written by romni-train (RomniStereoModule)"
         )
-    net = instantiate(net_cfg)
+    net = instantiate({k: v for k, v in net_cfg.items() if k != "backend"})
     load_state_dict_checked(net, state, str(path))
     data_spec = dict(hparams.get("data_spec") or {})
     spec = InferenceSpec(
@@ -201,6 +202,7 @@ def load_for_inference(
     equirect_size: Sequence[int] | None = None,
     num_invdepth: int | None = None,
     phi_deg: float | None = None,
+    backend: str = "auto",
 ) -> tuple[nn.Module, InferenceSpec]:
     """Build the network of a checkpoint, load its weights, and say which sweep it runs with.
 
@@ -210,6 +212,7 @@ def load_for_inference(
         iters: recurrent iterations (default: the checkpoint's evaluation iterations).
         equirect_size, num_invdepth, phi_deg: overrides of the sweep the checkpoint was trained with. The weights
             do not depend on them; the network's ``num_invdepth`` (its output clamp) is set to the requested N.
+        backend: 'auto' (the accelerations of :mod:`romnistereo.accel` for the device) or 'reference'.
 
     Returns:
         ``(net, spec)``: the network in eval mode on ``device`` (``net.iters`` set to ``spec.iters``) and the
@@ -219,6 +222,8 @@ def load_for_inference(
         RunFolderError: no checkpoint at ``ckpt_path``.
         CheckpointMismatchError: the file is not a checkpoint of this network.
     """
+    if backend not in BACKENDS:
+        raise InferenceError(f"model.backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     dev = resolve_device(device)
     path = resolve_checkpoint(ckpt_path)
     net, spec = _load_checkpoint(path, dev)
@@ -244,8 +249,10 @@ def load_for_inference(
     net.num_invdepth = spec.num_invdepth  # the test-mode clamp to [0, N-1] must use the sweep actually run
     net.iters = spec.iters
     net.eval()
-    log.info("loaded %s (%s): panorama %dx%d, N=%d, phi=%g, rgb=%s, iters=%d, device %s", path, spec.source,
-             *spec.equirect_size, spec.num_invdepth, spec.phi_deg, spec.use_rgb, spec.iters, dev)
+    accelerations = accelerate(net, backend, dev)
+    log.info("loaded %s (%s): panorama %dx%d, N=%d, phi=%g, rgb=%s, iters=%d, device %s, accelerations %s", path,
+             spec.source, *spec.equirect_size, spec.num_invdepth, spec.phi_deg, spec.use_rgb, spec.iters, dev,
+             ", ".join(accelerations) or "none")
     return net, spec
 
 
@@ -259,6 +266,7 @@ def load_from_config(cfg: DictConfig) -> tuple[nn.Module, InferenceSpec]:
         equirect_size=OmegaConf.select(cfg, "data.equirect_size", default=None),
         num_invdepth=OmegaConf.select(cfg, "data.num_invdepth", default=None),
         phi_deg=OmegaConf.select(cfg, "data.phi_deg", default=None),
+        backend=str(OmegaConf.select(cfg, "model.backend", default="auto")),
     )
 
 

@@ -1,7 +1,8 @@
 """The RomniStereo network, one component per module (RAFT-Stereo ``core/`` layout)."""
 
 from romnistereo.model.context import AdaptiveContext, ContextModule, ZeroContext, sample_depth_linear
-from romnistereo.model.corr import CorrPyramid
+from romnistereo.model.corr import CorrPyramid, correlation
+from romnistereo.model.cost_volume import CostVolume
 from romnistereo.model.extractor import ConvBNReLU, UnaryExtractor
 from romnistereo.model.generators import AllWeighting, Interleaving, OppositeAdaptive, PointwiseMLP, VolumeGenerator
 from romnistereo.model.loss import sequence_loss
@@ -30,6 +31,7 @@ __all__ = [
     "ConvBNReLU",
     "ConvGRU",
     "CorrPyramid",
+    "CostVolume",
     "DepthHead",
     "Interleaving",
     "MaskHead",
@@ -44,6 +46,7 @@ __all__ = [
     "ZeroContext",
     "build_model_from_checkpoint",
     "convex_upsample",
+    "correlation",
     "load_official_weights",
     "load_state_dict_checked",
     "model_kwargs_from_net_opts",

@@ -8,9 +8,6 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from romnistereo.accel import native
-from romnistereo.accel.gradbank import GradientBank
-
 
 def _taps(pos: Tensor, consts: tuple[Tensor, Tensor, Tensor, Tensor]) -> tuple[Tensor, Tensor]:
     """pos [B, h, w] (level-0 planes) -> (taps [B, h, w, L, T] long: the T = 2r+2 integer taps of every level, as
@@ -32,51 +29,9 @@ def _lookup(flat: Tensor, pos: Tensor, consts: tuple[Tensor, Tensor, Tensor, Ten
     return torch.lerp(vals[..., :-1], vals[..., 1:], frac.to(flat.dtype)[..., None])
 
 
-def _lookup_backward(buffer: Tensor, grad: Tensor, pos: Tensor, consts: tuple[Tensor, Tensor, Tensor, Tensor]) -> None:
-    # The taps are recomputed from the estimate: keeping them was 9.4 MB per iteration at paper size (int64 taps
-    # and their fractions), 113 MB of a training step's peak over 12 iterations, for ~1 ms of recomputation each.
-    taps, frac = _taps(pos, consts)
-    # Each tap's gradient from the two samples beside it, then one scatter (the lerp of overlapping slices would
-    # zero-fill a full tap tensor per slice and add them).
-    weight = frac.to(grad.dtype)[..., None]
-    g = grad.new_empty(taps.shape)
-    torch.mul(grad, 1 - weight, out=g[..., :-1])
-    g[..., -1:].zero_()
-    g[..., 1:].addcmul_(grad, weight)
-    buffer.scatter_add_(-1, taps.flatten(-2), g.flatten(-2))
-
-
-def _lookup_native(flat: Tensor, pos: Tensor, kernels: native.CorrKernels, tables: tuple[Tensor, Tensor],
-                   radius: int) -> Tensor:
-    """:func:`_lookup` by the C kernel, written channel-major: flat [B, h, w, P] contiguous float32, pos [B, h, w]
-    -> [B, L * (2r + 1), h, w]."""
-    b, h, w, p = flat.shape
-    first, size = tables
-    levels = first.numel()
-    out = flat.new_empty(b, levels * (2 * radius + 1), h, w)
-    pos = pos.contiguous()
-
-    def part(k: int, n: int) -> None:
-        kernels.lookup(flat.data_ptr(), pos.data_ptr(), b, h * w, p, levels, first.data_ptr(), size.data_ptr(),
-                       radius, *native.share(b * h * w, k, n), out.data_ptr())
-
-    native.run_parts(part, b * h * w)
-    return out
-
-
-def _lookup_native_backward(buffer: Tensor, grad: Tensor, pos: Tensor, kernels: native.CorrKernels,
-                            tables: tuple[Tensor, Tensor], radius: int) -> None:
-    """:func:`_lookup_backward` by the C kernel: adds the gradient of grad [B, L * (2r + 1), h, w] into buffer
-    [B, h, w, P] (contiguous); every pixel's row is its own, so the threads' pixel ranges never collide."""
-    b, h, w, p = buffer.shape
-    first, size = tables
-    grad, pos = grad.contiguous(), pos.contiguous()
-
-    def part(k: int, n: int) -> None:
-        kernels.lookup_backward(grad.data_ptr(), pos.data_ptr(), b, h * w, p, first.numel(), first.data_ptr(),
-                                size.data_ptr(), radius, *native.share(b * h * w, k, n), buffer.data_ptr())
-
-    native.run_parts(part, b * h * w)
+def correlation(reference: Tensor, target: Tensor) -> Tensor:
+    """The all-depth correlation <S_ref, S_tgt> / sqrt(C) over channels: [B, C, h, w, n] x 2 -> [B, h, w, n]."""
+    return torch.einsum("bchwn,bchwn->bhwn", reference, target) / math.sqrt(reference.shape[1])
 
 
 class CorrPyramid:
@@ -99,9 +54,7 @@ class CorrPyramid:
     def __init__(self, reference: Tensor, target: Tensor, num_levels: int = 4, radius: int = 4) -> None:
         if reference.shape != target.shape:
             raise ValueError(f"reference {tuple(reference.shape)} and target {tuple(target.shape)} differ")
-        channels = reference.shape[1]
-        corr = torch.einsum("bchwn,bchwn->bhwn", reference, target) / math.sqrt(channels)
-        self._build(corr, num_levels, radius)
+        self._build(correlation(reference, target), num_levels, radius)
 
     @classmethod
     def from_correlation(cls, corr: Tensor, num_levels: int = 4, radius: int = 4) -> CorrPyramid:
@@ -127,10 +80,7 @@ class CorrPyramid:
             starts.append(start + 1)  # first real plane of the level (after its leading zero plane)
             start += size + 2
         self.pyramid: list[Tensor] = [self.flat[..., s : s + n] for s, n in zip(starts, self.sizes)]
-        # Training: the 12 lookups' gradients go into one buffer (see romnistereo.accel.gradbank).
-        self._bank = GradientBank(self.flat)
         self._starts = starts
-        self._tables = (torch.tensor(starts), torch.tensor(self.sizes))  # int64, for the C lookup
         self._constants: dict[tuple[torch.device, torch.dtype], tuple[Tensor, Tensor, Tensor, Tensor]] = {}
 
     def _consts(self, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -163,17 +113,5 @@ class CorrPyramid:
         b, _, h, w = index.shape
         # A NaN estimate (diverged training) reads zeros instead of an out-of-range gather; the loss check names it.
         pos = torch.nan_to_num(index[:, 0], nan=-1e4, posinf=1e4, neginf=-1e4)  # [B, h, w]
-        kernels = self._native_kernels(pos)
-        if kernels is not None:
-            return self._bank.read(_lookup_native, _lookup_native_backward, pos, kernels, self._tables, self.radius)
-        out = self._bank.read(_lookup, _lookup_backward, pos, self._consts(pos.device, pos.dtype))
+        out = _lookup(self.flat, pos, self._consts(pos.device, pos.dtype))
         return out.view(b, h, w, -1).permute(0, 3, 1, 2).contiguous()
-
-    def _native_kernels(self, pos: Tensor) -> native.CorrKernels | None:
-        """The C lookup where it applies: float32 on the CPU, a contiguous pyramid."""
-        flat = self.flat
-        if flat.device.type != "cpu" or flat.dtype != torch.float32 or pos.dtype != torch.float32:
-            return None
-        if not flat.is_contiguous():
-            return None
-        return native.corr_kernels()

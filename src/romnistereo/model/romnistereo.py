@@ -1,32 +1,33 @@
-"""The RomniStereo network: extractor -> spherical sweep -> volume generator -> corr pyramid + context
--> M x (lookup -> ConvGRU update -> residual) -> convex upsampling.
+"""The RomniStereo network: extractor -> cost volume (spherical sweep, volume generator, correlation) -> context
+-> M x (correlation lookup -> ConvGRU update -> residual) -> convex upsampling (paper Sec. III).
 
 Units. The sweep grids sample n = N / 2^num_downsample spheres (every 2^num_downsample-th of the N
 inverse depths) at 1/2^num_downsample of the panorama resolution. The recurrent estimate lives on that
 grid in *half-sweep* units (plane k of the n planes); convex upsampling multiplies it by
 factor = 2^num_downsample, so every returned prediction is an inverse-depth index in units of the full
 N-sample sweep (0..N-1), at full resolution, exactly as the official code.
+
+This is the reference implementation, plain PyTorch on any device; :mod:`romnistereo.accel` swaps some of its
+components for faster drop-ins from outside (``romnistereo.accel.accelerate``).
 """
 
 from __future__ import annotations
 
 import contextlib
-import math
 import warnings
-from collections import OrderedDict
 from collections.abc import Callable
 from typing import Literal
 
 import torch
 import torch.utils.checkpoint
 from torch import Tensor, nn
+from torch.profiler import record_function
 
 from romnistereo.model.context import AdaptiveContext, ContextModule, ZeroContext
-from romnistereo.model.corr import CorrPyramid
+from romnistereo.model.cost_volume import CostVolume
 from romnistereo.model.extractor import UnaryExtractor
 from romnistereo.model.generators import OppositeAdaptive, VolumeGenerator
-from romnistereo.accel.gradbank import GradientBank
-from romnistereo.model.sweep import NUM_CAMERAS, SweepTable, spherical_sweep, sweep_gather
+from romnistereo.model.sweep import NUM_CAMERAS
 from romnistereo.model.update import SeamPadding, UpdateBlock
 from romnistereo.model.upsample import convex_upsample
 
@@ -37,16 +38,6 @@ PRECISIONS = ("fp32", "bf16")
 Recompute = Literal["none", "light", "cheap", "all"]
 #: Training-memory levels of ``RomniStereo(recompute=...)``, keeping the most first.
 RECOMPUTE_LEVELS = ("none", "light", "cheap", "all")
-#: Values (points x channels) per chunk of the fused sweep -> volume generation -> correlation pass
-#: (inference): large enough that per-op overheads vanish (measured best at 2^18-2^20), small enough that the
-#: chunk temporaries (the four gathered tables, the generator's intermediates) stay a few MB.
-VOLUME_CHUNK_ELEMENTS = 1 << 19
-#: ... but at least this many rays per chunk: each chunk costs ~25 small ops per camera, which at C = 32 (170 rays
-#: a chunk of 2^19) took ~15 % of the pass (paper size: 1.50 -> 1.30 s with 512 rays).
-VOLUME_CHUNK_MIN_RAYS = 512
-#: Sweep tables kept per model (one per calibration / grid tensor).
-MAX_SWEEP_TABLES = 4
-
 
 def _autocast(enabled: bool, device: torch.device) -> contextlib.AbstractContextManager:
     """CUDA fp16 autocast where the official code uses it; a no-op elsewhere.
@@ -102,29 +93,19 @@ class RomniStereo(nn.Module):
             of the extractor, volume generator, context and update block, while the sweep's sampling weights, the
             blending weights, the correlation and its normalisation, the lookups and the recurrent estimate (the
             depth accumulator) and the upsampling stay float32. Fast only where the hardware has bf16 units
-            (CUDA, or a CPU with AVX512-BF16/AMX); elsewhere oneDNN emulates it slowly and a warning says so.
+            (CUDA, or a CPU with AVX512-BF16/AMX); elsewhere oneDNN emulates it slowly.
             Takes precedence over ``mixed_precision``.
         recompute: what a training step recomputes in its backward pass instead of keeping (the memory / time
-            trade-off; the gradients and BatchNorm statistics are bit for bit the same at every level):
+            trade-off; the gradients and BatchNorm statistics are the same at every level):
             'none' keeps every activation; 'light' (default) recomputes the whole extractor
             (``torch.utils.checkpoint``; its BatchNorm statistics are still updated once a step), the update
             block's input concatenation and its motion encoder's first layers (36 -> 64 1x1, 1 -> 64 7x7;
             :mod:`romnistereo.model.recompute`); 'cheap' also the hidden layers of the residual and mask heads
-            (8 -> 128 3x3); 'all' each recurrent iteration's update block, the volume stage and the extractor.
-            Paper size, C = 4, peak memory against the official code's: none 0.75x, light 0.56x, cheap 0.49x,
-            all 0.45x; the time a step takes: light and cheap ~3 % more than none (paired A/B), all ~30 % more
-            (BENCHMARKS.md, session 10).
+            (2C -> 128 3x3); 'all' each recurrent iteration's update block, the cost volume and the extractor.
+            Peak memory and step time of each level: BENCHMARKS.md ("training memory").
         checkpoint_updates, recompute_cheap: deprecated booleans (configs before ``recompute``): when given,
             they set ``recompute`` to 'all' (``checkpoint_updates``), else 'cheap' or 'none'
             (``recompute_cheap``), as they meant.
-
-    Implementation notes (see BENCHMARKS.md for the measurements): for volume generators with a channels-last
-    form (all three built-in ones) the sweep is a precomputed bilinear gather (:class:`SweepTable`, cached per
-    grid tensor, see :meth:`clear_sweep_cache`) that yields channels-last volumes; in inference the sweep, the
-    volume generation and the correlation run fused in small chunks, so the four spherical volumes and the
-    target volume are never stored, and so they do in training for generators with a fused training form
-    (:meth:`VolumeGenerator.training_volumes`: opposite adaptive weighting); the update block's 3x3 convs use
-    Winograd (NNPACK) on CPU (:mod:`romnistereo.accel.fastconv`).
     """
 
     def __init__(
@@ -154,8 +135,6 @@ class RomniStereo(nn.Module):
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         self.precision = precision
         self.recompute = _recompute_level(recompute, checkpoint_updates, recompute_cheap)
-        self._sweep_tables: OrderedDict[tuple, tuple[Tensor, int, SweepTable]] = OrderedDict()
-        self._warned_bf16 = False
         self.base_channel = base_channel
         self.use_rgb = use_rgb
         self.encoder_downsample_twice = encoder_downsample_twice
@@ -176,6 +155,7 @@ class RomniStereo(nn.Module):
         if not isinstance(volume_generator, VolumeGenerator):
             raise TypeError(f"volume_generator must build a VolumeGenerator, got {type(volume_generator)}")
         self.volume_gen = volume_generator
+        self.cost_volume = CostVolume(corr_levels, corr_radius)
         self.context = self._build_context(context, base_channel, hidden, zero_beyond_last_plane)
         self.update_block = UpdateBlock(
             hidden_dim=hidden,
@@ -199,9 +179,10 @@ class RomniStereo(nn.Module):
         return spec
 
     def freeze_bn(self) -> None:
-        """Put every BatchNorm2d in eval mode (running statistics frozen). A later ``train()`` undoes it."""
+        """Put every BatchNorm (any kind, SyncBatchNorm included) in eval mode: running statistics frozen. A later
+        ``train()`` undoes it."""
         for m in self.modules():
-            if isinstance(m, nn.BatchNorm2d):
+            if isinstance(m, nn.modules.batchnorm._BatchNorm):
                 m.eval()
 
     def forward(
@@ -228,82 +209,73 @@ class RomniStereo(nn.Module):
         if imgs.dim() != 5 or imgs.shape[1] != NUM_CAMERAS:
             raise ValueError(f"imgs must be [B, 4, Cin, H, W], got {tuple(imgs.shape)}")
         b = imgs.shape[0]
-        device = imgs.device
         factor = 2**self.num_downsample
-        amp = self._autocast_factory(device)
-
-        # 'all' recomputes everything (checkpoint's own saved-tensor hooks); 'light' and 'cheap' parts of it.
+        amp = self._autocast_factory(imgs.device)
+        # What the backward pass recomputes instead of keeping: 'all' checkpoints every stage; every level but 'none'
+        # recomputes the extractor (its activations: 16 maps of 4 cameras at half resolution).
         level = self.recompute if torch.is_grad_enabled() and self.training else "none"
-        checkpointing = level == "all"
-        if level != "none":
-            # Every level but 'none' recomputes the extractor: its activations (16 maps of 4 cameras at half
-            # resolution; paper size, C = 4: ~360 MB) for one more extractor forward pass in the backward pass.
-            feats = torch.utils.checkpoint.checkpoint(self._encode_recomputable(amp), imgs.flatten(0, 1),
-                                                      use_reentrant=False)
-        else:
-            with amp():
-                feats = self.encoder(imgs.flatten(0, 1))
-        feats = feats.float()
-        fused = self.volume_gen.supports_fused and min(feats.shape[-2:]) >= 2
-        if fused:
-            fisheye = feats.view(b, NUM_CAMERAS, *feats.shape[1:])
-            if checkpointing and self._volumes_need_grad(feats):
-                reference, corr = torch.utils.checkpoint.checkpoint(self._volumes_fast, fisheye, grids, amp,
+
+        with record_function("romni.encoder"):
+            if level != "none":
+                feats = torch.utils.checkpoint.checkpoint(self._encode_recomputable(amp), imgs.flatten(0, 1),
+                                                          use_reentrant=False)
+            else:
+                with amp():
+                    feats = self.encoder(imgs.flatten(0, 1))
+            feats = feats.float()
+            feats = feats.view(b, NUM_CAMERAS, *feats.shape[1:])
+
+        with record_function("romni.cost_volume"):
+            if level == "all" and self._cost_volume_needs_grad(feats):
+                reference, corr = torch.utils.checkpoint.checkpoint(self._cost_volume, amp, feats, grids,
                                                                     use_reentrant=False)
             else:
-                reference, corr = self._volumes_fast(fisheye, grids, amp)
-            del fisheye  # a view of feats: it would keep the features alive through the iterations
-            # [B, C, h, w, n] view of the channels-last reference volume; it is the context volume too.
-            context_volume = reference.permute(0, 4, 1, 2, 3)
-            corr_fn = CorrPyramid.from_correlation(corr, num_levels=self.corr_levels, radius=self.corr_radius)
+                reference, corr = self._cost_volume(amp, feats, grids)
+            del feats
+            corr_fn = self.cost_volume.pyramid(corr)
             del corr
-        else:
-            volumes = spherical_sweep(feats.view(b, NUM_CAMERAS, *feats.shape[1:]), grids)
-            with amp():
-                reference, target = self.volume_gen(volumes, grids)
-            del volumes
-            reference, target = reference.float(), target.float()
-            context_volume = reference
-            corr_fn = CorrPyramid(reference, target, num_levels=self.corr_levels, radius=self.corr_radius)
-            del target
-        del feats
 
-        # Training: the context reads' gradients (first plane, lookups) go into one buffer (romnistereo.accel.gradbank).
-        bank = None
-        if fused and isinstance(self.context, AdaptiveContext) and reference.requires_grad:
-            bank = GradientBank(reference)
-        with amp():
-            net, inp = self.context.initial(context_volume, bank=bank) if bank is not None else \
-                self.context.initial(context_volume)
+        with record_function("romni.context"), amp():
+            net, inp = self.context.initial(reference)
         net = net.float()
 
-        h, w = context_volume.shape[2:4]
-        index = context_volume.new_zeros(b, 1, h, w, dtype=torch.float32)
+        h, w = reference.shape[2:4]
+        index = reference.new_zeros(b, 1, h, w, dtype=torch.float32)
         predictions: list[Tensor] = []
         for itr in range(iters):
             index = index.detach()
-            corr = corr_fn(index)
+            with record_function("romni.corr_lookup"):
+                corr = corr_fn(index)
             if itr > 0:
-                if bank is not None:
-                    inp = self.context.lookup(context_volume, index, bank=bank)
-                else:
-                    inp = self.context.lookup(context_volume, index)
+                with record_function("romni.context"):
+                    inp = self.context.lookup(reference, index)
             skip_mask = test_mode and itr < iters - 1
-            if checkpointing:
-                net, delta, up_mask = torch.utils.checkpoint.checkpoint(
-                    self._update, amp, net, inp, corr, index, skip_mask, "none", use_reentrant=False)
-            else:
-                net, delta, up_mask = self._update(amp, net, inp, corr, index, skip_mask, level)
+            with record_function("romni.update"):
+                if level == "all":
+                    net, delta, up_mask = torch.utils.checkpoint.checkpoint(
+                        self._update, amp, net, inp, corr, index, skip_mask, "none", use_reentrant=False)
+                else:
+                    net, delta, up_mask = self._update(amp, net, inp, corr, index, skip_mask, level)
             net = net.float()
             index = index + delta.float()
             if up_mask is not None:
-                predictions.append(
-                    convex_upsample(index, up_mask.float(), factor, circular_seam=self.seam_padding == "circular")
-                )
+                with record_function("romni.upsample"):
+                    predictions.append(convex_upsample(index, up_mask.float(), factor,
+                                                       circular_seam=self.seam_padding == "circular"))
 
         if test_mode:
             return predictions[-1].clamp(0, self.num_invdepth - 1)
         return predictions
+
+    def _cost_volume(self, amp: Callable[[], contextlib.AbstractContextManager], feats: Tensor,
+                     grids: Tensor) -> tuple[Tensor, Tensor]:
+        with amp():
+            return self.cost_volume(feats, grids, self.volume_gen)
+
+    def _cost_volume_needs_grad(self, feats: Tensor) -> bool:
+        """Whether the cost volume must be differentiable: features or generator parameters that need a gradient (a
+        frozen extractor still trains the generator)."""
+        return feats.requires_grad or any(p.requires_grad for p in self.volume_gen.parameters())
 
     def _update(self, amp: Callable[[], contextlib.AbstractContextManager], net: Tensor, inp: Tensor, corr: Tensor,
                 index: Tensor, no_upsample: bool, recompute: str) -> tuple[Tensor, Tensor, Tensor | None]:
@@ -314,37 +286,8 @@ class RomniStereo(nn.Module):
 
     def _autocast_factory(self, device: torch.device) -> Callable[[], contextlib.AbstractContextManager]:
         if self.precision == "bf16":
-            if device.type == "cpu" and not self._warned_bf16 and not _native_bf16_cpu():
-                warnings.warn(
-                    "precision='bf16' on a CPU without native bf16 units (AVX512-BF16/AMX): oneDNN emulates it and "
-                    "it is much slower than fp32 here", RuntimeWarning, stacklevel=3)
-                self._warned_bf16 = True
             return lambda: torch.autocast(device_type=device.type, dtype=torch.bfloat16)
         return lambda: _autocast(self.mixed_precision, device)
-
-    # -- the fused sweep -> volume generation -> correlation -------------------------------------------------
-
-    def clear_sweep_cache(self) -> None:
-        """Forget the precomputed sweep tables (they are rebuilt on the next forward)."""
-        self._sweep_tables.clear()
-
-    def sweep_table(self, grids: Tensor, feature_size: tuple[int, int]) -> SweepTable:
-        """The :class:`SweepTable` of ``grids`` for feature maps of ``feature_size``, cached.
-
-        The cache holds the grid tensor itself (so its memory cannot be reused by another tensor while cached)
-        and its version counter: an in-place change of the grids, or another grid tensor, builds a new table.
-        """
-        key = (grids.data_ptr(), tuple(grids.shape), tuple(grids.stride()), grids.dtype, grids.device,
-               tuple(int(s) for s in feature_size))
-        entry = self._sweep_tables.get(key)
-        if entry is not None and entry[1] == grids._version:
-            self._sweep_tables.move_to_end(key)
-            return entry[2]
-        table = SweepTable(grids, feature_size)
-        self._sweep_tables[key] = (grids, grids._version, table)
-        while len(self._sweep_tables) > MAX_SWEEP_TABLES:
-            self._sweep_tables.popitem(last=False)
-        return table
 
     def _encode_recomputable(self, amp: Callable[[], contextlib.AbstractContextManager]) -> Callable[[Tensor], Tensor]:
         """The extractor as a function for ``checkpoint``: its recomputation in the backward pass restores the
@@ -365,94 +308,3 @@ class RomniStereo(nn.Module):
                     t.copy_(before)
 
         return encode
-
-    def _volumes_need_grad(self, feats: Tensor) -> bool:
-        """Whether the volume stage must be differentiable: grad mode and features or generator parameters that need
-        a gradient (a frozen extractor still trains the generator)."""
-        return torch.is_grad_enabled() and (
-            feats.requires_grad or any(p.requires_grad for p in self.volume_gen.parameters()))
-
-    def _volumes_fast(
-        self, feats: Tensor, grids: Tensor, amp: Callable[[], contextlib.AbstractContextManager]
-    ) -> tuple[Tensor, Tensor]:
-        """Sweep + volume generation + correlation on channels-last volumes (see :mod:`romnistereo.model.sweep`).
-
-        Returns (reference [B, h, w, n, C] float32, correlation [B, h, w, n] float32, already / sqrt(C)).
-        """
-        if grids.dim() != 5 or grids.shape[0] != NUM_CAMERAS or grids.shape[-1] != 2:
-            raise ValueError(f"grids must be [4, h, w, n, 2], got {tuple(grids.shape)}")
-        b, cams, c, hf, wf = feats.shape
-        _, h, w, n, _ = grids.shape
-        sweep = self.sweep_table(grids, (hf, wf))
-        gen = self.volume_gen
-        columns = torch.arange(h * w, device=feats.device) % w
-        norm = math.sqrt(c)
-        coords = [sweep.coords(cam) for cam in range(cams)]
-        if self._volumes_need_grad(feats):
-            # Training: whole volumes through autograd (the gather's backward is a sparse S^T product).
-            sweep.build_transposed()
-            refs, corrs = [], []
-            for bi in range(b):
-                with amp():
-                    tables = [gen.fisheye_tables(cam, sweep.feature_table(feats[bi, cam], cam), coords[cam])
-                              for cam in range(cams)]
-                    fused_pass = gen.training_volumes(tables, sweep)
-                if fused_pass is not None:
-                    refs.append(fused_pass[0])
-                    corrs.append(fused_pass[1])
-                    continue
-                gathered = [[sweep_gather(t, sweep, cam).view(h * w, n, -1) for t in ts]
-                            for cam, ts in enumerate(tables)]
-                with amp():
-                    ref, tgt = gen.combine(gathered, columns, w)
-                ref, tgt = ref.float(), tgt.float()
-                refs.append(ref)
-                corrs.append(torch.linalg.vecdot(ref, tgt) / norm)
-            # One sample: views, not a stacked copy.
-            stack = (lambda ts: ts[0][None]) if b == 1 else torch.stack
-            return stack(refs).view(b, h, w, n, c), stack(corrs).view(b, h, w, n)
-
-        # Inference: fused in chunks of whole rays; only the reference volume and the correlation are stored.
-        reference = feats.new_empty(b, h * w, n, c)
-        corr = feats.new_empty(b, h * w, n)
-        ones = feats.new_ones(c)
-        rays = max(VOLUME_CHUNK_MIN_RAYS, VOLUME_CHUNK_ELEMENTS // (n * c))
-        bounds = sweep.chunk_bounds(rays * n)
-        for bi in range(b):
-            with amp():
-                tables = [[_pad_width(t) for t in gen.fisheye_tables(cam, sweep.feature_table(feats[bi, cam], cam),
-                                                                      coords[cam])]
-                          for cam in range(cams)]
-            for bound in bounds:
-                s, e = bound[0], bound[1]
-                q0, q1 = s // n, e // n
-                gathered = [[g.view(q1 - q0, n, -1) for g in sweep.gather_many(ts, cam, s, e,
-                                                                                sweep.chunk_entries(bound, cam))]
-                            for cam, ts in enumerate(tables)]
-                with amp():
-                    ref, tgt = gen.combine(gathered, columns[q0:q1], w, reference_out=reference[bi, q0:q1])
-                # <ref, tgt> over channels as a matrix-vector product (3x faster than a reduction for small C).
-                prod = torch.mul(ref.float(), tgt.float()).view(-1, c)
-                torch.mv(prod, ones, out=corr[bi, q0:q1].view(-1))
-                # Free this chunk's temporaries before the next chunk's are made (else both are held at once).
-                del gathered, ref, tgt, prod
-        corr.div_(norm)
-        return reference.view(b, h, w, n, c), corr.view(b, h, w, n)
-
-
-def _pad_width(table: Tensor) -> Tensor:
-    """Zero columns up to a width the gather kernel (fbgemm) runs fast: 8 or 16 for narrower tables (a 4- or
-    12-wide table gathers ~2.5x slower than an 8- or 16-wide one on AVX2 Zen 1, see BENCHMARKS.md). An 8-wide table
-    (C = 4 with the adaptive generators) stays 8 wide."""
-    width = table.shape[-1]
-    target = 8 if width <= 8 else 16 if width <= 16 else width
-    if target == width or table.device.type != "cpu":
-        return table
-    return torch.nn.functional.pad(table, (0, target - width))
-
-
-def _native_bf16_cpu() -> bool:
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except Exception:  # noqa: BLE001 - an old or unusual build
-        return False

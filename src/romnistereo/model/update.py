@@ -12,8 +12,8 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.profiler import record_function
 
-from romnistereo.accel import fastconv
 from romnistereo.model.recompute import CheapRecompute, cheap
 
 SeamPadding = Literal["zeros", "circular"]
@@ -37,17 +37,11 @@ class PanoConv2d(nn.Conv2d):
 
     def forward(self, x: Tensor) -> Tensor:
         """x: [B, Cin, h, w] -> [B, Cout, h, w]."""
-        return self.conv_with(x, self.weight, self.bias)
-
-    def conv_with(self, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
-        """This conv's padding and seam with another weight/bias (e.g. several convs' weights stacked so that
-        convs sharing an input run as one), through :func:`fastconv.conv2d` (Winograd 3x3 and other fast paths on
-        CPU)."""
         ph, pw = self.padding
         if self.seam_padding == "circular" and pw > 0:
             x = F.pad(x, (pw, pw, 0, 0), mode="circular")
             pw = 0
-        return fastconv.conv2d(x, weight, bias, (ph, pw))
+        return F.conv2d(x, self.weight, self.bias, padding=(ph, pw))
 
 
 class DepthHead(nn.Module):
@@ -66,12 +60,11 @@ class DepthHead(nn.Module):
         return torch.relu_(self.conv1(x))
 
 
-#: Largest hidden state (2C) for which the GRU runs its three gates as one conv (see :meth:`ConvGRU.forward`).
-FUSED_GATES_MAX_HIDDEN = 64
-
-
 class ConvGRU(nn.Module):
-    """Convolutional GRU: h [B, hidden, h, w], x [B, input, h, w] -> new h [B, hidden, h, w]."""
+    """Convolutional GRU: h [B, hidden, h, w], x [B, input, h, w] -> new h [B, hidden, h, w].
+
+    z = sigmoid(convz([h, x])), r = sigmoid(convr([h, x])), q = tanh(convq([r h, x])), h' = (1 - z) h + z q.
+    """
 
     def __init__(self, hidden_dim: int, input_dim: int, kernel_size: int = 3, seam_padding: SeamPadding = "zeros"):
         super().__init__()
@@ -81,31 +74,14 @@ class ConvGRU(nn.Module):
         self.convq = PanoConv2d(hidden_dim + input_dim, hidden_dim, kernel_size, pad, seam_padding)
 
     def forward(self, h: Tensor, x: Tensor | list[Tensor], rc: CheapRecompute | None = None) -> Tensor:
-        """``x`` may be given as a list of parts whose channel concatenation is the input (saves a copy). With
-        ``rc``, training keeps the parts instead of their concatenation (re-concatenated for the backward pass)."""
+        """``x`` may be given as a list of parts whose channel concatenation is the input. With ``rc``, training
+        keeps the parts instead of their concatenation [h, x] (re-concatenated for the backward pass)."""
         parts = list(x) if isinstance(x, (list, tuple)) else [x]
-        hidden = h.shape[1]
         hx = cheap(rc, _cat_channels, h, *parts)
-        zq, wq = self.convz, self.convq.weight
-        if hidden <= FUSED_GATES_MAX_HIDDEN:
-            # convq(cat[r*h, x]) = convq_h(r*h) + convq_x(x), and convq_x reads the same input as convz and convr,
-            # so all three run as one conv (one pass over the 2C+C+128 input channels instead of three, no second
-            # concatenation), plus a small 2C -> 2C conv. The zero block it adds costs more than it saves from
-            # 2C = 128 on (C = 32: 131 -> 118 ms per iteration; C = 64: 278 -> 288 ms).
-            wq_x = torch.cat([torch.zeros_like(wq[:, :hidden]), wq[:, hidden:]], dim=1)
-            out = zq.conv_with(hx, torch.cat([self.convz.weight, self.convr.weight, wq_x]),
-                               torch.cat([self.convz.bias, self.convr.bias, self.convq.bias]))
-            # split (not slices): its backward is one concatenation instead of zero-filled full-size gradients.
-            zr, qx = torch.split(out, [2 * hidden, hidden], dim=1)
-            z, r = torch.split(torch.sigmoid(zr), hidden, dim=1)
-            q = torch.tanh(qx + self.convq.conv_with(r * h, wq[:, :hidden], None))
-        else:
-            # convz and convr read the same input: one conv with both weights stacked.
-            zr = torch.sigmoid(zq.conv_with(hx, torch.cat([self.convz.weight, self.convr.weight]),
-                                            torch.cat([self.convz.bias, self.convr.bias])))
-            z, r = torch.split(zr, hidden, dim=1)
-            q = torch.tanh(self.convq(torch.cat([r * h, *parts], dim=1)))
-        return torch.lerp(h, q.to(h.dtype), z.to(h.dtype))  # (1 - z) * h + z * q in one pass
+        z = torch.sigmoid(self.convz(hx))
+        r = torch.sigmoid(self.convr(hx))
+        q = torch.tanh(self.convq(torch.cat([r * h, *parts], dim=1)))
+        return (1 - z) * h + z * q
 
 
 def _cat_channels(*parts: Tensor) -> Tensor:
@@ -208,11 +184,13 @@ class UpdateBlock(nn.Module):
         """
         with CheapRecompute(recompute in ("light", "cheap")) as rc:
             heads = rc if recompute == "cheap" else None
-            motion = self.encoder.features(corr, index, rc)
-            net = self.gru(net, [inp, *motion], rc)
-            del motion  # 128 channels: not held through the heads (at paper size it was part of the inference peak)
-            delta = self.depth_head(net, heads)
-            if no_upsample:
-                return net, delta, None
-            # Scale the mask to balance gradients (RAFT).
-            return net, delta, 0.25 * self.mask(net, heads)
+            with record_function("romni.update.motion_encoder"):
+                motion = self.encoder.features(corr, index, rc)
+            with record_function("romni.update.gru"):
+                net = self.gru(net, [inp, *motion], rc)
+            del motion  # 128 channels: not held through the heads (inference peak memory)
+            with record_function("romni.update.heads"):
+                delta = self.depth_head(net, heads)
+                # Scale the mask to balance gradients (RAFT).
+                mask = None if no_upsample else 0.25 * self.mask(net, heads)
+            return net, delta, mask

@@ -15,6 +15,7 @@ from lightning.pytorch.utilities import rank_zero_warn
 from omegaconf import DictConfig, OmegaConf
 from torch import Tensor, nn
 
+from romnistereo.accel import BACKENDS, accelerate
 from romnistereo.metrics import OmniMVSMetrics
 from romnistereo.model.loss import sequence_loss
 
@@ -63,7 +64,9 @@ class RomniStereoModule(L.LightningModule):
     name, see ``sweep_grids()``) and are moved to the module's device on first use.
 
     Args:
-        net: the network's config (``cfg.model``), instantiated here.
+        net: the network's config (``cfg.model``), instantiated here; its key ``backend`` ('auto', the default, or
+            'reference') chooses the accelerations (:func:`romnistereo.accel.accelerate`), applied once the device is
+            known (at the start of fitting, validating, testing or predicting) and listed in ``accelerations``.
         lr, weight_decay, eps: AdamW settings (paper: 5e-4, 1e-5, 1e-8).
         pct_start: one-cycle warm-up fraction (1 %, linear anneal, no momentum cycling, as the official code).
         loss_gamma: sequence-loss decay (0.9).
@@ -96,7 +99,12 @@ class RomniStereoModule(L.LightningModule):
                                    "pct_start": pct_start, "loss_gamma": loss_gamma, "train_iters": train_iters,
                                    "eval_iters": eval_iters, "nonfinite_loss": nonfinite_loss, "freeze_bn": freeze_bn,
                                    "data_spec": dict(data_spec or {})})
-        self.net: nn.Module = instantiate(net_cfg)
+        self.backend = str(net_cfg.get("backend", "auto"))
+        if self.backend not in BACKENDS:
+            raise ValueError(f"model.backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        self.net: nn.Module = instantiate({k: v for k, v in net_cfg.items() if k != "backend"})
+        #: The accelerations applied to the network for the device it runs on (see ``backend``).
+        self.accelerations: list[str] = []
         self.num_invdepth = int(self.net.num_invdepth)
         self._grids: dict[str, Tensor] = {}
         self.val_metrics = nn.ModuleDict()
@@ -133,6 +141,23 @@ class RomniStereoModule(L.LightningModule):
             for name in names:
                 if name not in store:
                     store[name] = OmniMVSMetrics(self.num_invdepth)
+
+    def accelerate(self) -> list[str]:
+        """Apply the backend's accelerations for the module's current device; returns their names."""
+        self.accelerations = accelerate(self.net, self.backend, self.device)
+        return self.accelerations
+
+    def on_fit_start(self) -> None:
+        self.accelerate()
+
+    def on_validation_start(self) -> None:
+        self.accelerate()
+
+    def on_test_start(self) -> None:
+        self.accelerate()
+
+    def on_predict_start(self) -> None:
+        self.accelerate()
 
     def on_train_epoch_start(self) -> None:
         if self.hparams.freeze_bn:
@@ -237,6 +262,8 @@ class RomniStereoModule(L.LightningModule):
             "frames_timed": len(times),
             "device": describe_device(self.device),
             "iters": int(self.hparams.eval_iters),
+            "backend": self.backend,
+            "accelerations": list(self.accelerations),
         }
 
     def predict_step(self, batch: Mapping[str, Any], batch_idx: int, dataloader_idx: int = 0) -> dict[str, Any]:
