@@ -9,10 +9,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 from conftest import GENERATORS
-from test_model_fast import graph_nodes
+from test_accel_volumes import graph_nodes
 from torch import nn
 
-from romnistereo.accel import clbatchnorm
+from romnistereo.accel import accelerate, clbatchnorm
+from romnistereo.accel.corr import FastCorrPyramid
 from romnistereo.model import (
     AdaptiveContext,
     AllWeighting,
@@ -290,12 +291,12 @@ def test_fused_batch_norm_relu_matches_batchnorm2d_then_relu() -> None:
 
 
 def test_corr_lookup_keeps_only_the_estimate_for_its_backward_pass() -> None:
-    """In training a lookup keeps the estimate [B, h, w] and the pyramid's per-level constants, not its taps
-    ([B, h, w, levels, 2r+2] int64, recomputed in the backward pass; 113 MB over 12 iterations at paper size)."""
+    """In training an accelerated lookup keeps the estimate [B, h, w] and the pyramid's per-level constants, not its
+    taps ([B, h, w, levels, 2r+2] int64, recomputed in the backward pass)."""
     h, w, n, levels, radius = 3, 4, 16, 4, 4
     corr = torch.randn(1, h, w, n, requires_grad=True)
     index = torch.rand(1, 1, h, w) * n
-    out = CorrPyramid.from_correlation(corr, num_levels=levels, radius=radius)(index)
+    out = FastCorrPyramid.from_correlation(corr, num_levels=levels, radius=radius)(index)
     reads = graph_nodes(out, "_ReadBackward")
     assert len(reads) == 1
     kept = [t for t in _leaves(reads[0].args) if isinstance(t, torch.Tensor)]
@@ -339,8 +340,9 @@ def test_extractor_trains_channels_last_like_nchw() -> None:
     """In training on CPU the extractor runs its few-channel layers channels-last (with the tiled BatchNorm): same
     features, gradients and BatchNorm statistics as the plain NCHW layer loop."""
     torch.manual_seed(0)
-    ours = UnaryExtractor(4).train()
-    plain = copy.deepcopy(ours)
+    plain = UnaryExtractor(4).train()
+    ours = copy.deepcopy(plain)
+    accelerate(ours, "auto")
     images = torch.randn(2, 1, 64, 80)
     feats = ours(images)
     assert feats.is_contiguous(memory_format=torch.channels_last)

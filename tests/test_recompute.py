@@ -9,9 +9,10 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from romnistereo.accel import accelerate
 from romnistereo.model import RomniStereo
 from romnistereo.model.recompute import CheapRecompute, _Recipe, cheap
-from test_model_fast import grids_with_edge_cases
+from test_accel_volumes import grids_with_edge_cases
 
 
 def _head_case(enabled: bool, counter: list[int]) -> tuple[list[torch.Tensor], weakref.ref]:
@@ -135,6 +136,7 @@ def test_model_recompute_keeps_no_extractor_activation() -> None:
     kept = {}
     for level in ("none", "light"):
         model = RomniStereo(base_channel=4, num_invdepth=16, iters=1, recompute=level)
+        accelerate(model, "auto")  # as runs do (the reference sweep keeps the extractor's output, its own input)
         shapes = []
 
         def pack(t: torch.Tensor, shapes: list = shapes) -> torch.Tensor:
