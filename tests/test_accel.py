@@ -174,7 +174,7 @@ def test_acceleration_equals_the_reference(name: str) -> None:
     assert case.acceleration in applied, f"{case.acceleration} did not engage ({applied})"
     ref_out, ref_grads = _outputs_and_grads(reference, case)
     fast_out, fast_grads = _outputs_and_grads(fast, case)
-    # Winograd and the fused sums change the rounding only (BENCHMARKS.md, "accuracy"): relative to the output scale.
+    # Winograd and the fused sums change the rounding only: the tolerance is relative to the output scale.
     for k, (a, b) in enumerate(zip(fast_out, ref_out)):
         scale = b.abs().max().item() + 1e-6
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * scale, msg=f"{name}: output {k}")

@@ -61,5 +61,5 @@ class FastCorrPyramid(CorrPyramid):
         pos = torch.nan_to_num(index[:, 0], nan=-1e4, posinf=1e4, neginf=-1e4)  # [B, h, w]
         if self.native and pos.dtype == torch.float32 and self.flat.is_contiguous():
             return self._bank.read(_lookup_native, _lookup_native_backward, pos, self._tables, self.radius)
-        out = self._bank.read(_lookup, _lookup_backward, pos, self._consts(pos.device, pos.dtype))
+        out = self._bank.read(_lookup, _lookup_backward, pos, self._consts)
         return out.view(b, h, w, -1).permute(0, 3, 1, 2).contiguous()

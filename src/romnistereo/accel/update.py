@@ -13,7 +13,7 @@ from romnistereo.model.recompute import CheapRecompute, cheap
 from romnistereo.model.update import ConvGRU, PanoConv2d
 
 #: Largest hidden state (2C) for which the GRU runs its three gates as one conv: the zero block that costs more
-#: than it saves from 2C = 128 on (BENCHMARKS.md, "update block").
+#: than it saves from 2C = 128 on (BENCHMARKS.md, "Tuning constants").
 FUSED_GATES_MAX_HIDDEN = 64
 
 

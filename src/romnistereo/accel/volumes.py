@@ -63,7 +63,7 @@ def _store(out: Tensor | None, op: Callable[..., Tensor], *args: Tensor) -> Tens
 
 
 #: Sphere points per chunk of the fused training pass (:class:`_OppositeVolumes`): large enough that per-chunk op
-#: overheads vanish, small enough that its temporaries stay small (BENCHMARKS.md, "fused volumes").
+#: overheads vanish, small enough that its temporaries stay small (BENCHMARKS.md, "Tuning constants").
 TRAIN_CHUNK_POINTS = 1 << 17
 
 
@@ -349,7 +349,7 @@ FUSED_FORMS: dict[type[VolumeGenerator], type[FusedForm]] = {
 }
 
 #: Values (points x channels) per chunk of the fused inference pass: large enough that per-op overheads vanish,
-#: small enough that the chunk temporaries stay a few MB (BENCHMARKS.md, "fused volumes").
+#: small enough that the chunk temporaries stay a few MB (BENCHMARKS.md, "Tuning constants").
 VOLUME_CHUNK_ELEMENTS = 1 << 19
 #: ... but at least this many rays per chunk: each chunk costs ~25 small ops per camera.
 VOLUME_CHUNK_MIN_RAYS = 512
@@ -365,7 +365,7 @@ def _tensor_version(t: Tensor) -> int | None:
 
 def _pad_width(table: Tensor) -> Tensor:
     """Zero columns up to a width the gather kernel (fbgemm) runs fast: 8 or 16 for narrower tables (BENCHMARKS.md,
-    "fused volumes"). An 8-wide table (C = 4 with the adaptive generators) stays 8 wide."""
+    "Tuning constants"). An 8-wide table (C = 4 with the adaptive generators) stays 8 wide."""
     width = table.shape[-1]
     target = 8 if width <= 8 else 16 if width <= 16 else width
     if target == width:

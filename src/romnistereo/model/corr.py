@@ -81,18 +81,16 @@ class CorrPyramid:
             start += size + 2
         self.pyramid: list[Tensor] = [self.flat[..., s : s + n] for s, n in zip(starts, self.sizes)]
         self._starts = starts
-        self._constants: dict[tuple[torch.device, torch.dtype], tuple[Tensor, Tensor, Tensor, Tensor]] = {}
+        self._consts = self._constants(corr.device, corr.dtype)
 
-    def _consts(self, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        key = (device, dtype)
-        if key not in self._constants:
-            self._constants[key] = (
-                torch.tensor([0.5**lvl for lvl in range(self.num_levels)], device=device, dtype=dtype),
-                torch.tensor(self._starts, device=device, dtype=dtype)[:, None],
-                torch.tensor(self.sizes, device=device, dtype=dtype)[:, None],
-                torch.arange(-self.radius, self.radius + 2, device=device, dtype=dtype),
-            )
-        return self._constants[key]
+    def _constants(self, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(scale [L]: 2^-l; first [L, 1]: each level's first plane in ``flat``; size [L, 1]: its planes; offsets
+        [2r + 2]: -r .. r + 1), made on the device from integers (no host-to-device copy, so no synchronisation)."""
+        levels = torch.arange(self.num_levels, device=device)
+        sizes = torch.full_like(levels, self.sizes[0]).div(2**levels, rounding_mode="floor")
+        starts = torch.cumsum(sizes + 2, 0) - sizes - 1
+        return (torch.pow(0.5, levels).to(dtype), starts.to(dtype)[:, None], sizes.to(dtype)[:, None],
+                torch.arange(-self.radius, self.radius + 2, device=device, dtype=dtype))
 
     @property
     def out_channels(self) -> int:
@@ -113,5 +111,5 @@ class CorrPyramid:
         b, _, h, w = index.shape
         # A NaN estimate (diverged training) reads zeros instead of an out-of-range gather; the loss check names it.
         pos = torch.nan_to_num(index[:, 0], nan=-1e4, posinf=1e4, neginf=-1e4)  # [B, h, w]
-        out = _lookup(self.flat, pos, self._consts(pos.device, pos.dtype))
+        out = _lookup(self.flat, pos, self._consts)
         return out.view(b, h, w, -1).permute(0, 3, 1, 2).contiguous()
