@@ -354,10 +354,11 @@ def worker_dataloader(spec: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     if size.name == "synthetic":
         from romnistereo.data.datamodule import SyntheticDataModule
+        from romnistereo.synth import PresetRenderer
 
         dm = SyntheticDataModule(train_sets=["omnithings"], test_sets=["omnithings"], frames=max(frames, 8),
                                  equirect_size=size.equirect_size, num_invdepth=size.num_invdepth,
-                                 cache_dir=spec["cache_dir"], val_fraction=0.0)
+                                 cache_dir=spec["cache_dir"], val_fraction=0.0, renderer=PresetRenderer())
         dm.setup("fit")
         loader = dm.train_dataloader()
         out["num_workers"] = dm.num_workers
