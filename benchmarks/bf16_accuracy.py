@@ -1,5 +1,5 @@
-"""Does precision='bf16' change the test metrics? fp32 vs bf16 (and the fp32 path with the fast convs off) of the
-same weights on synthetic test frames.
+"""Does precision='bf16' change the test metrics? fp32 vs bf16 (and the fp32 reference network, no accelerations:
+``fp32_exact_convs``) of the same weights on synthetic test frames.
 
     python benchmarks/bf16_accuracy.py --weights WEIGHTS.pth [--preset omnithings] [--frames 48] [--cache-dir DIR]
     python benchmarks/bf16_accuracy.py --run RUN_DIR [--emulate-bf16] [--check-frames 2] [--json OUT.json]
@@ -31,10 +31,11 @@ from hydra.utils import instantiate
 from omegaconf import OmegaConf
 from torch.utils._python_dispatch import TorchDispatchMode
 
+from romnistereo.accel import accelerate
 from romnistereo.data.datamodule import SyntheticDataModule
 from romnistereo.metrics import OmniMVSMetrics
-from romnistereo.accel import fastconv
 from romnistereo.model import RomniStereo, build_model_from_checkpoint
+from romnistereo.synth import PresetRenderer
 
 #: Issue 6's bound on how far bf16 may move the test metrics (MAE and >1, both in % of N).
 MAE_TARGET, GT1_TARGET = 0.02, 0.2
@@ -104,15 +105,19 @@ def main() -> None:
             overrides["cache_dir"] = args.cache_dir
         dm = instantiate(data_cfg, **overrides)
 
-        def build(precision: str) -> RomniStereo:
-            return _run_model(ckpt, net_cfg, precision)
+        def build(precision: str, backend: str = "auto") -> RomniStereo:
+            model = _run_model(ckpt, net_cfg, precision)
+            accelerate(model, backend, "cpu")
+            return model
     else:
         dm = SyntheticDataModule(train_sets=[args.preset], test_sets=[args.preset], frames=args.frames,
                                  equirect_size=(64, 256), num_invdepth=64, cache_dir=args.cache_dir, augment=False,
-                                 max_test_frames=args.max_test_frames, num_workers=0)
+                                 max_test_frames=args.max_test_frames, num_workers=0, renderer=PresetRenderer())
 
-        def build(precision: str) -> RomniStereo:
-            return build_model_from_checkpoint(args.weights, num_invdepth=64, precision=precision).eval()
+        def build(precision: str, backend: str = "auto") -> RomniStereo:
+            model = build_model_from_checkpoint(args.weights, num_invdepth=64, precision=precision).eval()
+            accelerate(model, backend, "cpu")
+            return model
     dm.setup("test")
     grids = dm.sweep_grids()
     loaders = dict(zip(dm.test_names, dm.test_dataloader(), strict=True))
@@ -122,8 +127,8 @@ def main() -> None:
         with torch.no_grad(), _maybe(mode):
             return model(batch["images"], grids[name], None, test_mode=True)
 
-    modes = {"fp32": ("fp32", True, None), "fp32_exact_convs": ("fp32", False, None),
-             "bf16": ("bf16", True, EmulatedBF16Products() if args.emulate_bf16 else None)}
+    modes = {"fp32": ("fp32", "auto", None), "fp32_exact_convs": ("fp32", "reference", None),
+             "bf16": ("bf16", "auto", EmulatedBF16Products() if args.emulate_bf16 else None)}
     results: dict[str, Any] = {"source": str(args.run if args.run is not None else args.weights),
                                "emulated_bf16": bool(args.emulate_bf16)}
 
@@ -145,21 +150,17 @@ def main() -> None:
         results["emulation_check"] = check
         print("emulation check (inverse-depth index units):", json.dumps(check))
 
-    for mode, (precision, fast, dispatch) in modes.items():
-        model = build(precision)
-        fastconv.set_fast_conv(fast)
+    for mode, (precision, backend, dispatch) in modes.items():
+        model = build(precision, backend)
         per_set: dict[str, Any] = {}
         start, frames = time.perf_counter(), 0
-        try:
-            for name, loader in loaders.items():
-                metric = OmniMVSMetrics(num_invdepth)
-                for batch in loader:
-                    pred = predict(model, name, batch, dispatch)
-                    metric.update(pred[:, 0], batch["gt"], batch["valid"])
-                    frames += batch["images"].shape[0]
-                per_set[name] = {k: float(v) for k, v in metric.compute().items()}
-        finally:
-            fastconv.set_fast_conv(True)
+        for name, loader in loaders.items():
+            metric = OmniMVSMetrics(num_invdepth)
+            for batch in loader:
+                pred = predict(model, name, batch, dispatch)
+                metric.update(pred[:, 0], batch["gt"], batch["valid"])
+                frames += batch["images"].shape[0]
+            per_set[name] = {k: float(v) for k, v in metric.compute().items()}
         per_set["seconds_per_frame"] = (time.perf_counter() - start) / max(frames, 1)
         results[mode] = per_set
         print(mode, json.dumps(per_set))

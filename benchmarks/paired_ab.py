@@ -1,13 +1,14 @@
-"""Paired in-process A/B of one of our fast paths: the paper-size C = 4 training step (or inference) with the path
+"""Paired in-process A/B of our accelerations: the paper-size C = 4 training step (or inference) with one switch
 on and off, alternated in one process and interleaved with the official step, so that both halves of a pair see
 the same phase of the machine (BENCHMARKS.md: between processes timings vary by 10-40 %).
 
-    python benchmarks/paired_ab.py --reference-repo PATH [--switch smallconv] [--kind train] [--rounds 8]
+    python benchmarks/paired_ab.py --reference-repo PATH [--switch backend] [--kind train] [--rounds 8]
 
---switch: ``smallconv`` (the extractor's 4-channel C kernels), ``native`` (every C kernel), ``fastconv`` (Winograd,
-the single-output head, the C kernels: ROMNI_FAST_CONV=0 when off). Prints each round and the medians: on, off,
-the official, the per-pair ratio off / on, and the official's speed-up over each. Without --reference-repo the
-official step is left out.
+--switch: ``backend`` (every acceleration: ``accelerate(model, 'auto')`` vs ``'reference'``), one acceleration by
+its name (e.g. ``update.fast_conv``: its modules switched back to the reference component when off), or
+``smallconv`` (the extractor's 4-channel C kernels). Prints each round and the medians: on, off, the official, the
+per-pair ratio off / on, and the official's speed-up over each. Without --reference-repo the official step is left
+out.
 """
 
 from __future__ import annotations
@@ -24,19 +25,41 @@ from pathlib import Path
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
+from torch import nn  # noqa: E402
 
-from romnistereo.apps import bench  # noqa: E402
-from romnistereo.accel import fastconv, native, smallconv  # noqa: E402
+from romnistereo.accel import accelerate, registered, smallconv  # noqa: E402
+from romnistereo.benchmarking.cases import write_weights  # noqa: E402
+from romnistereo.benchmarking.worker import Runner  # noqa: E402
+
+SWITCHES = ("backend", "smallconv", *(acc.name for acc in registered()))
 
 
-def _switches() -> dict[str, Callable[[bool], None]]:
-    supports = smallconv.supports
+def _switch(name: str, model: nn.Module, device: torch.device) -> Callable[[bool], None]:
+    """Turns ``name`` on or off in ``model`` (an accelerated network)."""
+    if name == "backend":
 
-    def small(on: bool) -> None:
-        # The extractor asks smallconv.supports() for each layer: refusing every layer leaves it on oneDNN.
-        smallconv.supports = supports if on else (lambda x, conv: False)
+        def every(on: bool) -> None:
+            accelerate(model, "auto" if on else "reference", device)
 
-    return {"smallconv": small, "native": native.set_native, "fastconv": fastconv.set_fast_conv}
+        return every
+    if name == "smallconv":
+        supports = smallconv.supports
+
+        def small(on: bool) -> None:
+            # The extractor asks smallconv.supports() for each layer: refusing every layer leaves it on oneDNN.
+            smallconv.supports = supports if on else (lambda x, conv: False)
+
+        return small
+    acc = next(a for a in registered() if a.name == name)
+    modules = [m for m in model.modules() if type(m) is acc.replacement]
+    if not modules:
+        raise SystemExit(f"--switch {name}: not applied to this network here")
+
+    def one(on: bool) -> None:
+        for m in modules:
+            m.__class__ = acc.replacement if on else acc.target
+
+    return one
 
 
 def _timed(fn: Callable[[], object]) -> float:
@@ -48,7 +71,7 @@ def _timed(fn: Callable[[], object]) -> float:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--reference-repo", default=None, help="a checkout of HalleyJiang/RomniStereo")
-    p.add_argument("--switch", choices=sorted(_switches()), default="smallconv")
+    p.add_argument("--switch", choices=SWITCHES, default="backend")
     p.add_argument("--kind", choices=("train", "infer"), default="train")
     p.add_argument("--rounds", type=int, default=8)
     p.add_argument("--weights", default=None, help="official-format C = 4 weights (default: seeded random)")
@@ -58,16 +81,13 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         spec = {"size": "paper", "case": "train_step_C4" if args.kind == "train" else "infer_C4",
                 "cache_dir": args.cache_dir or tmp, "weights_path": str(Path(tmp) / "w4.pth"),
-                "reference_repo": args.reference_repo}
-        bench.write_weights(spec["weights_path"], 4, 192, args.weights, 0)
-        runner = bench._Runner(spec)
+                "reference_repo": args.reference_repo, "backend": "auto"}
+        write_weights(spec["weights_path"], 4, 192, args.weights, 0)
+        runner = Runner(spec)
         ours = runner.ours()
-        run = runner.train_fn(ours, False) if args.kind == "train" else runner.infer_fn(ours, False)
-        ref = None
-        if args.reference_repo:
-            net = runner.official()
-            ref = runner.train_fn(net, True) if args.kind == "train" else runner.infer_fn(net, True)
-        switch = _switches()[args.switch]
+        run = runner.fn(ours, False)
+        ref = runner.fn(runner.official(), True) if args.reference_repo else None
+        switch = _switch(args.switch, ours, runner.device)
         for on in (True, False):  # warm-up of both
             switch(on)
             run()
