@@ -14,7 +14,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 
 from romnistereo.apps.common import register_resolvers
-from romnistereo.data.io import write_image, write_invdepth
+from romnistereo.formats import write_image, write_invdepth
 from romnistereo.geometry import OcamCamera, Rig
 from romnistereo.model import AllWeighting, Interleaving, OppositeAdaptive
 

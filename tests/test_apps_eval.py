@@ -16,8 +16,8 @@ import yaml
 from romnistereo.apps.eval import main
 from romnistereo.apps.inference import load_for_inference
 from romnistereo.data.datamodule import collate
-from romnistereo.data.io import write_image, write_invdepth
 from romnistereo.data.omnimvs import OmniMVSDataset, OmniMVSOptions
+from romnistereo.formats import write_image, write_invdepth
 from romnistereo.metrics import OmniMVSMetrics
 from romnistereo.model import RomniStereo, save_official_checkpoint
 from romnistereo.training.module import RomniStereoModule

@@ -13,7 +13,7 @@ import torch
 import yaml
 
 from romnistereo.apps.predict import main
-from romnistereo.data.io import read_image, read_invdepth, write_image
+from romnistereo.formats import read_image, read_invdepth, write_image
 from romnistereo.geometry import spherical_rays
 from romnistereo.model import RomniStereo, save_official_checkpoint
 from romnistereo.training.module import RomniStereoModule

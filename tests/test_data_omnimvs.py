@@ -9,7 +9,6 @@ import pytest
 import torch
 import yaml
 
-from romnistereo.data.io import DataFileError, read_image, write_image, write_invdepth
 from romnistereo.data.omnimvs import (
     OmniMVSDataset,
     OmniMVSOptions,
@@ -20,6 +19,7 @@ from romnistereo.data.omnimvs import (
 )
 from romnistereo.data.splits import UnknownDatasetError
 from romnistereo.data.transforms import AugmentOptions, rgb_to_grey
+from romnistereo.formats import DataFileError, read_image, write_image, write_invdepth
 from romnistereo.geometry import ConfigError, InvDepthScale
 
 from conftest import tiny_rig
@@ -131,7 +131,7 @@ def test_gt_index_in_range_crop_and_hand_conversion(tiny: Path) -> None:
     assert valid.any()
     assert gt[valid].min() >= 0 and gt[valid].max() <= N_INV - 1
     # crop: rows round((16 - 8) / 2) = 4 .. 11 of the stored map; index by hand: (inv - 1/max_depth) / step
-    from romnistereo.data.io import read_invdepth
+    from romnistereo.formats import read_invdepth
 
     full = read_invdepth(tiny / "omnidepth_gt_32" / "00001.tiff")
     step = (1 / MIN_DEPTH - ds.scale.min_invdepth) / (N_INV - 1)

@@ -14,7 +14,7 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from romnistereo.data.io import DataFileError, read_image, read_invdepth, write_image, write_invdepth
+from romnistereo.formats import DataFileError, read_image, read_invdepth, write_image, write_invdepth
 from romnistereo.geometry import ConfigError, OcamCamera, load_rig, parse_rig
 
 from conftest import tiny_rig

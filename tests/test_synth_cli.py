@@ -14,7 +14,7 @@ import pytest
 import tifffile
 import yaml
 
-from romnistereo.data.io import read_image, read_invdepth
+from romnistereo.formats import read_image, read_invdepth
 from romnistereo.geometry.rig import load_rig
 from romnistereo.synth import GENERATOR_VERSION, OutputDirError, generate_dataset, load_calibration, split_frames
 from romnistereo.synth.cli import main

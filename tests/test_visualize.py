@@ -15,7 +15,7 @@ import yaml
 from lightning.pytorch.loggers import TensorBoardLogger
 
 from romnistereo.data.datamodule import OmniMVSDataModule
-from romnistereo.data.io import read_image, write_image, write_invdepth
+from romnistereo.formats import read_image, write_image, write_invdepth
 from romnistereo.geometry import OcamCamera, Rig, spherical_rays
 from romnistereo.training.callbacks import VisualizationCallback
 from romnistereo.training.module import RomniStereoModule

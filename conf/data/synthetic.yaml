@@ -1,6 +1,8 @@
 # The embedded default: synthetic OmniThings-like scenes through the real urban rig at 1/4 size, rendered on
 # first use into ${paths.cache_dir}/synthetic and reused. CPU-sized: 192x200 fisheyes -> 64x256 panorama, N=64.
 _target_: romnistereo.data.datamodule.SyntheticDataModule
+renderer:                    # renders a preset missing from the cache: romni-synth's generator
+  _target_: romnistereo.synth.PresetRenderer
 train_sets: [omnithings]
 test_sets: [omnithings, omnihouse, sunny]
 frames: 96

@@ -14,7 +14,7 @@ import shutil
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import lightning as L
 import torch
@@ -228,14 +228,27 @@ class OmniMVSDataModule(L.LightningDataModule):
         return {"root": str(self.root), "train_sets": self.train_sets, "test_sets": self.test_sets}
 
 
+class SyntheticRenderer(Protocol):
+    """Renders one synthetic preset into a new dataset folder (:class:`romnistereo.synth.PresetRenderer`).
+
+    The data layer only calls it: the data configs name the renderer, so that data never imports synth.
+    """
+
+    #: The generator's version: part of the cache key, so that a changed generator renders afresh.
+    version: str
+
+    def __call__(self, out: Path, *, preset: str, frames: int, seed: int, scale: float, gt_width: int) -> None: ...
+
+
 class SyntheticDataModule(OmniMVSDataModule):
     """The embedded default: synthetic datasets rendered by ``romni-synth``, generated on first use.
 
     Each preset is rendered once into ``<cache_dir>/synthetic/<preset>-<digest>/`` (the digest covers every
-    generator argument) and reused afterwards; generation writes into a temporary folder renamed into place, so
-    concurrent runs never see a half-written dataset.
+    generator argument and the renderer's version) and reused afterwards; generation writes into a temporary
+    folder renamed into place, so concurrent runs never see a half-written dataset.
 
     Args:
+        renderer: renders a missing preset (``romnistereo.synth.PresetRenderer()``; the data configs pass it).
         frames: frames rendered per preset (the generator's own train/test split applies).
         scale: image scale of the urban rig (0.25 -> 192x200 fisheyes).
         gt_width: GT panorama width (default: the panorama width ``equirect_size[1]``).
@@ -252,6 +265,8 @@ class SyntheticDataModule(OmniMVSDataModule):
         gt_width: int | None = None,
         synth_seed: int = 0,
         cache_dir: str | os.PathLike | None = None,
+        *,
+        renderer: SyntheticRenderer,
         **kwargs: Any,
     ) -> None:
         cache = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
@@ -261,22 +276,19 @@ class SyntheticDataModule(OmniMVSDataModule):
         self.scale = float(scale)
         self.gt_width = int(gt_width) if gt_width is not None else self.equirect_size[1]
         self.synth_seed = int(synth_seed)
+        self.renderer = renderer
 
     def _generator_args(self, preset: str) -> dict[str, Any]:
         return {"preset": preset, "frames": self.frames, "seed": self.synth_seed, "scale": self.scale,
                 "gt_width": self.gt_width}
 
     def dataset_dir(self, name: str) -> Path:
-        from romnistereo.synth import GENERATOR_VERSION
-
-        args = self._generator_args(name) | {"version": GENERATOR_VERSION}
+        args = self._generator_args(name) | {"version": self.renderer.version}
         digest = hashlib.sha256(json.dumps(args, sort_keys=True).encode()).hexdigest()[:12]
         return self.root / f"{name}-{digest}"
 
     def prepare_data(self) -> None:
         """Render every missing preset (Lightning calls this on one process only)."""
-        from romnistereo.synth import generate_dataset
-
         for name in dict.fromkeys(self.train_sets + self.val_sets + self.test_sets):
             target = self.dataset_dir(name)
             if (target / "config.yaml").is_file():
@@ -284,7 +296,7 @@ class SyntheticDataModule(OmniMVSDataModule):
             self.root.mkdir(parents=True, exist_ok=True)
             tmp = Path(tempfile.mkdtemp(dir=self.root, prefix=f".{target.name}."))
             try:
-                generate_dataset(out=tmp / "data", **self._generator_args(name))
+                self.renderer(tmp / "data", **self._generator_args(name))
                 try:
                     os.rename(tmp / "data", target)
                 except OSError:

@@ -3,7 +3,8 @@
 * :mod:`~romnistereo.synth.scenes`: primitives, scene descriptions and the five presets;
 * :mod:`~romnistereo.synth.textures`: solid (view-independent) textures, lighting and sky;
 * :mod:`~romnistereo.synth.render`: tiled ray casting of the fisheye images and the ground-truth panorama;
-* :mod:`~romnistereo.synth.generate`: the dataset folder (:func:`generate_dataset`, the API the CLI calls);
+* :mod:`~romnistereo.synth.generate`: the dataset folder (:func:`generate_dataset`, the API the CLI calls) and
+  :class:`PresetRenderer`, what the synthetic DataModule renders with;
 * :mod:`~romnistereo.synth.cli`: ``romni-synth``.
 """
 
@@ -12,6 +13,7 @@ from romnistereo.synth.generate import (
     GENERATOR_VERSION,
     GenerationResult,
     OutputDirError,
+    PresetRenderer,
     default_gt_width,
     generate_dataset,
     load_calibration,
@@ -28,6 +30,7 @@ __all__ = [
     "GenerationResult",
     "OutputDirError",
     "Preset",
+    "PresetRenderer",
     "RenderedFrame",
     "RigRenderer",
     "Scene",

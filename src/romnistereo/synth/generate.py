@@ -27,7 +27,7 @@ import numpy as np
 import torch
 import yaml
 
-from romnistereo.data.io import write_image, write_invdepth
+from romnistereo.formats import CONFIG_FILE, GT_DIR_FMT, IMG_FMT, MASK_FMT, write_image, write_invdepth
 from romnistereo.geometry.rig import Rig, load_rig, parse_rig
 from romnistereo.synth.render import RigRenderer
 from romnistereo.synth.scenes import PRESETS, make_scene
@@ -38,8 +38,6 @@ GENERATOR_VERSION = "1.3"
 DEFAULT_SCALE = 0.25
 #: Name of the calibration embedded in the package (the real urban rig of the Sunny/Cloudy/Sunset datasets).
 URBAN = "urban"
-IMG_FMT = "cam%d/%05d.png"
-GT_DIR_FMT = "omnidepth_gt_%d"
 #: Surfaces must stay this much farther from the rig centre than the farthest camera.
 CAMERA_CLEARANCE = 0.2
 
@@ -85,7 +83,7 @@ def split_frames(frames: int) -> dict[str, list[list[int]]]:
 
 def read_synthetic_meta(path: str | Path) -> dict[str, Any] | None:
     """The ``synthetic:`` section of ``path/config.yaml`` if ``path`` is a romni-synth output, else None."""
-    cfg = Path(path) / "config.yaml"
+    cfg = Path(path) / CONFIG_FILE
     if not cfg.is_file():
         return None
     try:
@@ -119,7 +117,7 @@ def _remove_old_output(out: Path) -> None:
         name = entry.name
         if entry.is_dir() and (re.fullmatch(r"cam\d+", name) or name.startswith("omnidepth_gt_")):
             shutil.rmtree(entry)
-        elif entry.is_file() and (name == "config.yaml" or re.fullmatch(r"mask\d+\.png", name)
+        elif entry.is_file() and (name == CONFIG_FILE or re.fullmatch(r"mask\d+\.png", name)
                                   or re.fullmatch(r"lt_\(.*\)\.hwd", name)):
             entry.unlink()
 
@@ -129,7 +127,7 @@ def _config_document(rig: Rig, min_depth: float, meta: dict[str, Any]) -> dict[s
     doc = Rig(rig.cameras, min_depth, dataset).to_config()
     for i, cam in enumerate(doc["cameras"]):
         cam["img_dir"] = f"cam{i + 1}"
-        cam["invalid_mask"] = f"mask{i + 1}.png"
+        cam["invalid_mask"] = MASK_FMT % (i + 1)
     doc["synthetic"] = meta
     return doc
 
@@ -139,7 +137,7 @@ def _write_config(out: Path, doc: dict[str, Any]) -> None:
     text += yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=120)
     tmp = out / ".config.yaml.tmp"
     tmp.write_text(text)
-    tmp.replace(out / "config.yaml")
+    tmp.replace(out / CONFIG_FILE)
 
 
 def _render_frames(rig: Rig, gt_width: int, supersample: int, preset: str, seed: int, min_depth: float,
@@ -244,7 +242,7 @@ def generate_dataset(
     _write_config(out, doc)  # first, so that an interrupted run is recognised as ours and can be --overwrite'n
     for i, cam in enumerate(rig.cameras):
         mask = np.where(cam.invalid_mask().numpy(), 255, 0).astype(np.uint8)
-        write_image(out / f"mask{i + 1}.png", mask)
+        write_image(out / (MASK_FMT % (i + 1)), mask)
 
     frame_ids = list(range(1, frames + 1))
     jobs = min(workers, frames)
@@ -260,3 +258,18 @@ def generate_dataset(
     meta["complete"] = True
     _write_config(out, doc)
     return GenerationResult(out, frames, time.perf_counter() - start)
+
+
+class PresetRenderer:
+    """What a synthetic DataModule renders a missing preset with (the data configs name it as its ``renderer``).
+
+    Renders in this process (``workers=1``): the DataModule's caller may already hold threads or a GPU.
+    """
+
+    version: str = GENERATOR_VERSION
+
+    def __call__(self, out: Path, *, preset: str, frames: int, seed: int, scale: float, gt_width: int) -> None:
+        generate_dataset(preset=preset, out=out, frames=frames, seed=seed, scale=scale, gt_width=gt_width)
+
+    def __repr__(self) -> str:
+        return f"PresetRenderer(version={self.version!r})"
