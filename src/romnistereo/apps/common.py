@@ -2,49 +2,35 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from collections.abc import Callable
 from pathlib import Path
 
 from omegaconf import OmegaConf
 
-CONF_ENV = "ROMNI_CONF_DIR"
+from romnistereo.training.lineage import RunFolderError, resolve_checkpoint, run_dir_of
+
+#: The package holding the Hydra configs: the project's conf/ folder, installed under this name by the wheel and by
+#: the editable install alike (see setup.py).
+CONF_PACKAGE = "romnistereo.conf"
 
 
-class RunFolderError(FileNotFoundError):
-    """A run folder or checkpoint that cannot be used as asked; the message names it and what to do."""
+def config_path() -> str:
+    """The apps' primary Hydra config path, ``pkg://romnistereo.conf``.
 
-
-def conf_dir() -> Path:
-    """The Hydra config folder: ``$ROMNI_CONF_DIR``, else ``conf/`` of the source checkout this package runs from."""
-    if os.environ.get(CONF_ENV):
-        path = Path(os.environ[CONF_ENV])
-    else:
-        path = Path(__file__).resolve().parents[3] / "conf"
-    if not (path / "train.yaml").is_file():
-        raise RunFolderError(
-            f"{path}: no Hydra configs (train.yaml) here; install the package editable from its checkout "
-            f"(pip install -e .) or point {CONF_ENV} at the project's conf/ folder"
-        )
-    return path
-
-
-def resolve_checkpoint(path: str | os.PathLike, prefer: tuple[str, ...] = ("last.ckpt",)) -> Path:
-    """A checkpoint file from a checkpoint path or a run folder (``<run>/checkpoints/last.ckpt``).
+    Users add config folders with ``--config-dir DIR`` or ``hydra.searchpath=[file://DIR]``; ``--config-path``
+    replaces the primary path.
 
     Raises:
-        RunFolderError: nothing usable there (never a silent fresh start).
+        RunFolderError: the package is not importable (an install that does not map conf/: reinstall).
     """
-    p = Path(path).expanduser()
-    if p.is_file():
-        return p.resolve()
-    if p.is_dir():
-        for folder in (p / "checkpoints", p):
-            for name in prefer:
-                if (folder / name).is_file():
-                    return (folder / name).resolve()
-        raise RunFolderError(f"{p}: no checkpoint found (looked for checkpoints/{prefer[0]}); nothing to resume from")
-    raise RunFolderError(f"{p}: no such run folder or checkpoint file")
+    if importlib.util.find_spec(CONF_PACKAGE) is None:
+        raise RunFolderError(
+            f"the package {CONF_PACKAGE} (the Hydra configs) is not installed; reinstall romnistereo "
+            "(pip install -e . in its checkout, or pip install the wheel)"
+        )
+    return f"pkg://{CONF_PACKAGE}"
 
 
 def latest_finished_run(runs_dir: str | os.PathLike, task_name: str) -> Path:
@@ -67,14 +53,6 @@ def resolve_init_source(source: str, runs_dir: str | os.PathLike) -> Path:
     if str(source).startswith("latest:"):
         return latest_finished_run(runs_dir, str(source).split(":", 1)[1])
     return Path(str(source)).expanduser()
-
-
-def run_dir_of(path: str | os.PathLike) -> Path:
-    """The run folder of a run folder or of a checkpoint inside ``<run>/checkpoints/``."""
-    p = Path(path).expanduser().resolve()
-    if p.is_file():
-        return p.parent.parent if p.parent.name == "checkpoints" else p.parent
-    return p
 
 
 def _run_dir_resolver(resume: object, default: str) -> str:

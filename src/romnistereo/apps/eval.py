@@ -25,7 +25,8 @@ from omegaconf import DictConfig, OmegaConf
 from torch import nn
 from torch.utils.data import DataLoader
 
-from romnistereo.apps.common import conf_dir, register_resolvers
+from romnistereo.apps.common import config_path, register_resolvers
+from romnistereo.apps.console import metrics_table
 from romnistereo.apps.inference import (
     InferenceError,
     InferenceSpec,
@@ -37,12 +38,11 @@ from romnistereo.apps.inference import (
     report_errors,
 )
 from romnistereo.data.datamodule import collate
-from romnistereo.data.io import DataFileError
 from romnistereo.data.omnimvs import DEFAULT_GT_FMT, OmniMVSDataset
 from romnistereo.data.splits import format_frames
+from romnistereo.formats import DataFileError
 from romnistereo.geometry import load_rig
 from romnistereo.metrics import OmniMVSMetrics
-from romnistereo.report.console import metrics_table
 from romnistereo.visualize import publish_mode
 
 log = logging.getLogger(__name__)
@@ -160,7 +160,7 @@ def main() -> None:
     """Console entry point (``romni-eval``)."""
     register_resolvers()
     task = report_errors("romni-eval")(run)
-    hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="eval")(task)()
+    hydra.main(version_base="1.3", config_path=config_path(), config_name="eval")(task)()
 
 
 if __name__ == "__main__":

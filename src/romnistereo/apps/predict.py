@@ -23,7 +23,7 @@ import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from torch.utils.data import DataLoader
 
-from romnistereo.apps.common import conf_dir, register_resolvers
+from romnistereo.apps.common import config_path, register_resolvers
 from romnistereo.apps.inference import (
     InferenceError,
     config_frames,
@@ -35,9 +35,9 @@ from romnistereo.apps.inference import (
     require,
 )
 from romnistereo.data.datamodule import collate
-from romnistereo.data.io import DataFileError, write_image, write_invdepth
 from romnistereo.data.omnimvs import OmniMVSDataset
 from romnistereo.data.splits import format_frames
+from romnistereo.formats import DataFileError, write_image, write_invdepth
 from romnistereo.geometry import InvDepthScale, load_or_build_sweep_grids, load_rig
 from romnistereo.visualize import DEFAULT_MAX_DEPTH, colorize_invdepth, point_cloud, render_panorama, write_ply
 
@@ -139,7 +139,7 @@ def main() -> None:
     """Console entry point (``romni-predict``)."""
     register_resolvers()
     task = report_errors("romni-predict")(run)
-    hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="predict")(task)()
+    hydra.main(version_base="1.3", config_path=config_path(), config_name="predict")(task)()
 
 
 if __name__ == "__main__":

@@ -24,12 +24,12 @@ from omegaconf import DictConfig, OmegaConf
 from romnistereo import __version__
 from romnistereo.apps.common import (
     RunFolderError,
-    conf_dir,
+    config_path,
     register_resolvers,
     resolve_checkpoint,
     resolve_init_source,
 )
-from romnistereo.report.console import metrics_table
+from romnistereo.apps.console import metrics_table
 from romnistereo.training.checkpoint_io import AtomicCheckpointIO
 from romnistereo.training.lineage import RUN_CONFIG, init_from
 from romnistereo.training.module import RomniStereoModule
@@ -181,7 +181,7 @@ def _run(cfg: DictConfig) -> Path:
 def main() -> None:
     """Console entry point (``romni-train``)."""
     register_resolvers()
-    hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="train")(run)()
+    hydra.main(version_base="1.3", config_path=config_path(), config_name="train")(run)()
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""Pretrain -> finetune: initialise a run from another run's weights and record where they came from."""
+"""Run folders and their checkpoints; pretrain -> finetune: initialise a run from another run's weights and record
+where they came from."""
 
 from __future__ import annotations
 
@@ -11,11 +12,40 @@ import torch
 import yaml
 from torch import nn
 
-from romnistereo.apps.common import resolve_checkpoint, run_dir_of
 from romnistereo.model.official import CheckpointMismatchError, load_official_weights, load_state_dict_checked
 
 #: The resolved config every run saves beside its checkpoints.
 RUN_CONFIG = "config.yaml"
+
+
+class RunFolderError(FileNotFoundError):
+    """A run folder or checkpoint that cannot be used as asked; the message names it and what to do."""
+
+
+def resolve_checkpoint(path: str | os.PathLike, prefer: tuple[str, ...] = ("last.ckpt",)) -> Path:
+    """A checkpoint file from a checkpoint path or a run folder (``<run>/checkpoints/last.ckpt``).
+
+    Raises:
+        RunFolderError: nothing usable there (never a silent fresh start).
+    """
+    p = Path(path).expanduser()
+    if p.is_file():
+        return p.resolve()
+    if p.is_dir():
+        for folder in (p / "checkpoints", p):
+            for name in prefer:
+                if (folder / name).is_file():
+                    return (folder / name).resolve()
+        raise RunFolderError(f"{p}: no checkpoint found (looked for checkpoints/{prefer[0]}); nothing to resume from")
+    raise RunFolderError(f"{p}: no such run folder or checkpoint file")
+
+
+def run_dir_of(path: str | os.PathLike) -> Path:
+    """The run folder of a run folder or of a checkpoint inside ``<run>/checkpoints/``."""
+    p = Path(path).expanduser().resolve()
+    if p.is_file():
+        return p.parent.parent if p.parent.name == "checkpoints" else p.parent
+    return p
 
 
 def sha256_of(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
