@@ -217,6 +217,15 @@ def test_workers_sleep_openmp_unless_the_environment_chooses() -> None:
     assert worker_env({"PYTHONPATH": "/x"})["PYTHONPATH"].endswith(os.pathsep + "/x")
 
 
+@pytest.mark.skipif(not Path("/proc/self/status").is_file(), reason="Linux's /proc")
+def test_a_workers_peak_memory_is_its_own_not_its_parents() -> None:
+    parent = torch.ones(64 << 20)  # 256 MB touched here, in the parent
+    code = "from romnistereo.benchmarking.worker import _peak_rss_mb; print(_peak_rss_mb())"
+    child = float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+    assert 0 < child < 200, child
+    del parent
+
+
 def test_an_unknown_case_fails_with_the_case_forms(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exc:
         main(["--cases", "infer_C4,infer_Cx"])

@@ -8,8 +8,8 @@ Every case runs in fresh subprocesses (so that one case's allocations cannot inf
   output difference and, with ``--stages``, each stage's time from ``torch.profiler`` ranges (and, with
   ``--floors``, its FLOPs and bytes moved, and the conv rate and copy bandwidth that turn them into floors);
 * one *memory* worker per implementation runs the case once from a fresh process and reports its RSS
-  high-water mark (``resource.getrusage(RUSAGE_SELF).ru_maxrss``, whole process, so torch's own ~300 MB are in
-  both) and the RSS just before the case (``rss_before_mb``); on CUDA ``torch.cuda.max_memory_allocated``.
+  high-water mark (``VmHWM`` of /proc/self/status, whole process, so torch's own ~300 MB are in both; elsewhere
+  ``ru_maxrss``) and the RSS just before the case (``rss_before_mb``); on CUDA ``torch.cuda.max_memory_allocated``.
 
 Our network runs with the accelerations of ``--backend`` (``romnistereo.accel.accelerate``): ``auto`` (every one
 that supports the device) or ``reference`` (none); ``--backend auto,reference`` runs each network case with both,

@@ -8,8 +8,8 @@ and reads that line back (or the error and the tail of stderr).
   own loader), runs them on the same inputs interleaved (ours, official, ours, ...) after the warm-up, and reports
   every time, the median and min, the output difference and, with ``stages``, one profiled run's seconds per stage
   (and, with ``floors``, another run's FLOPs and bytes per stage and this machine's rates);
-* ``memory`` runs one implementation once and reports the RSS high-water mark of the whole process
-  (``ru_maxrss``, so torch's own ~300 MB are in both) and the RSS just before the run; on CUDA
+* ``memory`` runs one implementation once and reports the RSS high-water mark of the whole worker process
+  (VmHWM, else ``ru_maxrss``; torch's own ~300 MB are in both) and the RSS just before the run; on CUDA
   ``torch.cuda.max_memory_allocated``;
 * ``sweep_grid``, ``dataloader``, ``synth_render``: the grids' build, the training loader, the renderer.
 
@@ -98,7 +98,16 @@ def _rss_mb() -> float:
         return float("nan")
 
 
-def _maxrss_mb() -> float:
+def _peak_rss_mb() -> float:
+    """This process image's RSS high-water mark. On Linux ``ru_maxrss`` carries the parent's peak across fork and
+    exec (a worker reads at least its parent's peak), so VmHWM, which starts afresh at exec, comes first."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except (OSError, ValueError, IndexError):
+        pass
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return peak / 2**20 if sys.platform == "darwin" else peak / 1024
 
@@ -277,7 +286,7 @@ def worker_memory(spec: dict[str, Any]) -> dict[str, Any]:
     for _ in range(2 if r.kind == "train" else 1):  # training: the second step has the optimizer state too
         fn()
     r.sync()
-    out: dict[str, Any] = {"peak_mb": _maxrss_mb(), "rss_before_mb": before}
+    out: dict[str, Any] = {"peak_mb": _peak_rss_mb(), "rss_before_mb": before}
     if impl != "ref":
         out["accelerations"] = r.accelerations
     if r.device.type == "cuda":
