@@ -1,18 +1,20 @@
-"""The C kernels of romnistereo.accel.native: the build (cache, errors, fallback) and the Winograd tile layouts."""
+"""The C kernels of romnistereo.accel.native: the build (cache, errors, fallback), the Winograd tile layouts and the
+correlation lookup against their definitions."""
 
 from __future__ import annotations
 
 import os
 import shutil
 import time
+import warnings
 from pathlib import Path
 
 import pytest
 import torch
 
 from romnistereo.accel import fastconv, native
-from romnistereo.model.corr import CorrPyramid
 from romnistereo.accel.native import build
+from romnistereo.model.corr import CorrPyramid
 
 needs_cc = pytest.mark.skipif(shutil.which(os.environ.get("CC") or "cc") is None, reason="no C compiler")
 
@@ -21,7 +23,13 @@ needs_cc = pytest.mark.skipif(shutil.which(os.environ.get("CC") or "cc") is None
 def fresh_loader(monkeypatch: pytest.MonkeyPatch) -> None:
     """Forget the process's loaded kernels for one test (and put them back after it)."""
     monkeypatch.setattr(build, "_loaded", {})
-    monkeypatch.setitem(build._state, "enabled", True)
+    monkeypatch.setattr(build, "_failures", {})
+
+
+@pytest.fixture
+def no_compiler(fresh_loader: None, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A machine without a C compiler (for this test's fresh loader)."""
+    monkeypatch.setattr(build, "default_compiler", lambda: "/nonexistent/cc")
 
 
 @needs_cc
@@ -55,9 +63,10 @@ def test_unbuildable_kernels_warn_once_and_fall_back(fresh_loader: None, monkeyp
         raise native.NativeBuildError("no C compiler 'cc' on PATH")
 
     monkeypatch.setattr(build, "build_library", fail)
-    with pytest.warns(RuntimeWarning, match="slower torch path: no C compiler"):
+    with pytest.warns(RuntimeWarning, match="using the reference path: no C compiler"):
         assert native.winograd_kernels() is None
     assert native.winograd_kernels() is None  # remembered: no second build or warning
+    assert not native.winograd_available()
     torch.manual_seed(0)
     x, grad = torch.randn(1, 24, 14, 20), torch.randn(1, 24, 14, 20)
     exp = torch.ops.aten.convolution_backward(grad, x, torch.zeros(24, 24, 3, 3), None, [1, 1], [1, 1], [1, 1], False,
@@ -65,10 +74,22 @@ def test_unbuildable_kernels_warn_once_and_fall_back(fresh_loader: None, monkeyp
     torch.testing.assert_close(fastconv.winograd_weight_grad(x, grad, (1, 1)), exp, rtol=1e-4, atol=1e-4)
 
 
-def test_switched_off_kernels_are_not_built(fresh_loader: None, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(build, "build_library", lambda *a, **k: pytest.fail("built although switched off"))
-    native.set_native(False)
-    assert not native.native_enabled() and native.winograd_kernels() is None
+def test_forget_loaded_builds_again(fresh_loader: None, monkeypatch: pytest.MonkeyPatch) -> None:
+    builds = []
+
+    def fail(name: str, *args: object, **kwargs: object) -> Path:
+        builds.append(name)
+        raise native.NativeBuildError("no C compiler 'cc' on PATH")
+
+    monkeypatch.setattr(build, "build_library", fail)
+    with pytest.warns(RuntimeWarning, match=r"\(corr\.c\)"):
+        assert not native.corr_available()
+    assert build.failure("corr") == "no C compiler 'cc' on PATH"
+    native.forget_loaded()
+    assert build.failure("corr") is None
+    with pytest.warns(RuntimeWarning):
+        assert not native.corr_available()
+    assert builds == ["corr", "corr"]
 
 
 def _torch_tiles(x: torch.Tensor, grad: torch.Tensor, pad: tuple[int, int], y0: int, rows: int
@@ -98,7 +119,7 @@ def _torch_tiles(x: torch.Tensor, grad: torch.Tensor, pad: tuple[int, int], y0: 
 @pytest.mark.parametrize("pad", [(1, 1), (0, 2), (2, 0)])
 def test_winograd_tiles_match_their_definition(pad: tuple[int, int], fresh_loader: None) -> None:
     """Batch 2, a map that is no multiple of the tiles, asymmetric padding, a band of tile rows in the middle and the
-    last (ragged) one, the channels split in two calls."""
+    last (ragged) one; the operator's channels split over 3 threads (the raw kernels in two calls each)."""
     kernels = native.winograd_kernels()
     assert kernels is not None
     torch.manual_seed(0)
@@ -118,41 +139,79 @@ def test_winograd_tiles_match_their_definition(pad: tuple[int, int], fresh_loade
         eu, ev = _torch_tiles(x, grad, pad, y0, rows)
         torch.testing.assert_close(u.double(), eu, rtol=1e-5, atol=1e-4)
         torch.testing.assert_close(v.double(), ev, rtol=1e-5, atol=1e-4)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(3)
+        try:
+            u.fill_(float("nan"))
+            v.fill_(float("nan"))
+            native.winograd_tiles_(x, grad, pad, y0, rows, u, v)
+        finally:
+            torch.set_num_threads(threads)
+        torch.testing.assert_close(u.double(), eu, rtol=1e-5, atol=1e-4)
+        torch.testing.assert_close(v.double(), ev, rtol=1e-5, atol=1e-4)
+
+
+def _pyramid_rows(corr: torch.Tensor, levels: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The lookup's inputs by their definition: flat [B, h, w, P] (each level of ``corr`` [B, h, w, n] average-pooled
+    by 2^l along n, framed by a zero plane on either side), first / size [L] int64."""
+    rows, first, size, start, level = [], [], [], 0, corr
+    for lvl in range(levels):
+        if lvl:
+            level = level[..., : level.shape[-1] // 2 * 2].unflatten(-1, (-1, 2)).mean(-1)
+        rows.append(torch.nn.functional.pad(level, (1, 1)))
+        first.append(start + 1)
+        size.append(level.shape[-1])
+        start += level.shape[-1] + 2
+    return torch.cat(rows, -1), torch.tensor(first), torch.tensor(size)
+
+
+def _lookup_by_definition(flat: torch.Tensor, pos: torch.Tensor, first: torch.Tensor, size: torch.Tensor,
+                          radius: int) -> torch.Tensor:
+    """[B, L * (2r + 1), h, w]: level l sampled at pos / 2^l + k - r, linearly between the integer planes beside it,
+    zero outside the level (float64, differentiable in flat)."""
+    out = []
+    for lvl, (f, n) in enumerate(zip(first.tolist(), size.tolist())):
+        x = pos.double() * 0.5**lvl
+        x0 = torch.floor(x)
+        frac = x - x0
+        for k in range(-radius, radius + 1):
+            taps = [torch.clamp(x0 + k + j, -1, n).long() + f for j in (0, 1)]
+            lo, hi = (torch.gather(flat, -1, t[..., None])[..., 0] for t in taps)
+            out.append(lo + (hi - lo) * frac)
+    return torch.stack(out, 1)
 
 
 @needs_cc
 @pytest.mark.parametrize("shape", [(2, 5, 7, 48), (1, 3, 50, 31), (3, 2, 45, 20)])
-def test_corr_lookup_kernel_matches_the_torch_lookup(shape: tuple[int, int, int, int], fresh_loader: None,
-                                                     monkeypatch: pytest.MonkeyPatch) -> None:
-    """Values and gradients of the C lookup against the torch gather, with estimates inside, beyond either end,
-    NaN and huge; batch > 1 and pixel ranges split over threads (more pixels than one block of 64)."""
-    assert native.corr_kernels() is not None
+def test_corr_lookup_op_matches_its_definition(shape: tuple[int, int, int, int], fresh_loader: None) -> None:
+    """Values and gradients of romni::corr_lookup(_backward) against the lookup's definition in float64, with
+    estimates inside, beyond either end and huge (the model replaces NaN by -1e4); batch > 1 and pixel ranges
+    split over threads (more pixels than one block of 64)."""
+    assert native.corr_available()
     torch.manual_seed(0)
     b, h, w, n = shape
-    corr = torch.randn(*shape)
-    index = torch.rand(b, 1, h, w) * (n + 12) - 6
-    index[0, 0, 0, :4] = torch.tensor([float("nan"), 1e30, -1e30, float("inf")])
+    flat, first, size = _pyramid_rows(torch.randn(*shape), 4)
+    pos = torch.rand(b, h, w) * (n + 12) - 6
+    pos[0, 0, :4] = torch.tensor([-1e4, 1e30, -1e30, 1e4])
+    got = native.corr_lookup(flat, pos, first, size, 4)
+    assert got.shape == (b, 36, h, w) and got.is_contiguous()
+    leaf = flat.double().requires_grad_()
+    exp = _lookup_by_definition(leaf, pos, first, size, 4)
+    torch.testing.assert_close(got.double(), exp.detach(), rtol=1e-6, atol=1e-6)
     grad = torch.randn(b, 36, h, w)
-    results = []
-    for on in (True, False):
-        monkeypatch.setitem(build._state, "enabled", on)
-        leaf = corr.clone().requires_grad_()
-        pyramid = CorrPyramid.from_correlation(leaf, 4, 4)
-        out = pyramid(index)
-        assert out.shape == (b, 36, h, w) and out.is_contiguous()
-        out.backward(grad)
-        results.append((out.detach(), leaf.grad))
-    (got, got_grad), (exp, exp_grad) = results
-    torch.testing.assert_close(got, exp, rtol=1e-6, atol=1e-6)
-    torch.testing.assert_close(got_grad, exp_grad, rtol=1e-6, atol=1e-5)
+    (exp_grad,) = torch.autograd.grad(exp, leaf, grad.double())
+    buffer = torch.ones_like(flat)  # the gradient is added to it
+    native.corr_lookup_backward_(buffer, grad, pos, first, size, 4)
+    torch.testing.assert_close(buffer.double() - 1, exp_grad, rtol=1e-5, atol=1e-5)
 
 
-def test_corr_lookup_without_kernels_takes_the_torch_path(fresh_loader: None, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(build, "build_library", lambda *a, **k: pytest.fail("built although switched off"))
-    native.set_native(False)
+def test_corr_pyramid_without_a_compiler_takes_the_torch_path(no_compiler: None) -> None:
+    with pytest.warns(RuntimeWarning, match=r"\(corr\.c\).*reference path: no C compiler '/nonexistent/cc'"):
+        assert not native.corr_available()
     pyramid = CorrPyramid.from_correlation(torch.randn(1, 2, 3, 16), 2, 1)
-    assert pyramid._native_kernels(torch.zeros(1, 2, 3)) is None
-    assert pyramid(torch.full((1, 1, 2, 3), 4.0)).shape == (1, 6, 2, 3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # where the pyramid itself asks for the kernels
+        assert pyramid(torch.full((1, 1, 2, 3), 4.0)).shape == (1, 6, 2, 3)
 
 
 @needs_cc

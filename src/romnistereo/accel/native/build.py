@@ -1,16 +1,18 @@
-"""Builds and loads the package's C kernels (``model/native/*.c``) with the system C compiler.
+"""Builds and loads the package's C kernels (``accel/native/*.c``) with the system C compiler.
 
 Why plain C through ctypes: the kernels need only float pointers, so they build in a fraction of a second with
 ``cc`` (a torch C++ extension compiles torch's headers for minutes and needs ninja), and a ctypes call releases
-the GIL, so that a few Python threads split the channels between the cores.
+the GIL, so that a few Python threads split the work between the cores. Callers do not use these handles
+directly: :mod:`.ops` wraps every entry point in a checked ``torch.library`` operator (``romni::*``).
 
 The library is built on first use into ``<cache>/native/`` (:func:`romnistereo.geometry.sweep.default_cache_dir`),
 named by a digest of the source, the flags and the compiler's version, written to a temporary name and renamed into
 place (DDP ranks starting together may build at once; none sees a partial file). Instruction-set flags follow
 torch's CPU capability, and the capability is in the name, so nodes of different CPU types sharing one home
-directory never load each other's build. Without a compiler, or where the build or load fails, the loader warns once
-and returns ``None``: callers then take their torch path (same results up to rounding). ``ROMNI_NATIVE=0`` (or
-:func:`set_native`) switches the kernels off.
+directory never load each other's build. The compiler is ``$CC``, else ``cc`` (:func:`default_compiler`). Without
+one, or where the build or load fails, the loader warns once per kernel family and returns ``None``: the
+availability checks of :mod:`.ops` then say False and callers take their reference path (same results up to
+rounding).
 """
 
 from __future__ import annotations
@@ -36,8 +38,6 @@ import torch
 from romnistereo.geometry.sweep import default_cache_dir
 
 SOURCE_DIR = Path(__file__).resolve().parent
-_OFF = ("0", "false", "off", "no")
-_state = {"enabled": os.environ.get("ROMNI_NATIVE", "1").lower() not in _OFF}
 _lock = threading.Lock()
 
 
@@ -45,14 +45,9 @@ class NativeBuildError(RuntimeError):
     """The C compiler is missing or failed on one of the package's kernels."""
 
 
-def set_native(enabled: bool) -> None:
-    """Switch the C kernels on or off for this process (on by default; ``ROMNI_NATIVE=0`` starts them off)."""
-    _state["enabled"] = bool(enabled)
-
-
-def native_enabled() -> bool:
-    """Whether callers may use the C kernels (they still fall back where the build is impossible)."""
-    return bool(_state["enabled"])
+def default_compiler() -> str:
+    """The C compiler the kernels are built with: ``$CC``, else ``cc`` (a name on PATH or a path)."""
+    return os.environ.get("CC") or "cc"
 
 
 def compiler_flags() -> list[str]:
@@ -66,13 +61,13 @@ def compiler_flags() -> list[str]:
 
 def build_library(name: str, cache_dir: str | Path | None = None, compiler: str | None = None) -> Path:
     """``SOURCE_DIR/<name>.c`` compiled into a shared library under ``cache_dir/native`` (reused when it exists);
-    returns its path. ``compiler``: default ``$CC``, else ``cc``. Raises :class:`NativeBuildError`."""
+    returns its path. ``compiler``: default :func:`default_compiler`. Raises :class:`NativeBuildError`."""
     source = SOURCE_DIR / f"{name}.c"
-    cc = compiler or os.environ.get("CC") or "cc"
+    cc = compiler or default_compiler()
     exe = shutil.which(cc)
     if exe is None:
         raise NativeBuildError(f"no C compiler {cc!r} on PATH to build {source.name}: install gcc or clang, or set "
-                               "CC to one; ROMNI_NATIVE=0 silences this")
+                               "CC to one")
     flags = compiler_flags()
     try:
         version = subprocess.run([exe, "--version"], capture_output=True, text=True, timeout=60).stdout
@@ -155,59 +150,77 @@ def _load_volumes() -> VolumeKernels:
 
 @dataclass(frozen=True)
 class SmallConvKernels:
-    """The 4 -> 4 channel 3x3 convs of ``smallconv.c``: forward (also the input gradient) and weight gradient."""
+    """The 4 -> 4 channel 3x3 convs of ``smallconv.c``: forward (also the input gradient) and weight gradient.
+    ``vectorised``: built with AVX2 + FMA (the scalar build is correct but slower than oneDNN)."""
 
     forward: ctypes._CFuncPtr
     weight_grad: ctypes._CFuncPtr
+    vectorised: bool
 
 
-def _load_smallconv() -> SmallConvKernels | None:
+def _load_smallconv() -> SmallConvKernels:
     lib = ctypes.CDLL(str(build_library("smallconv")))
-    if not _signature(lib.romni_smallconv_vectorised, ctypes.c_int)():
-        # The scalar build is slower than oneDNN: not worth calling.
-        return None
     long_, ptr = ctypes.c_long, ctypes.c_void_p
     return SmallConvKernels(_signature(lib.romni_smallconv_forward, None, ptr, ptr, ptr, *[long_] * 6, ptr),
-                            _signature(lib.romni_smallconv_weight_grad, None, ptr, ptr, *[long_] * 6, ptr))
+                            _signature(lib.romni_smallconv_weight_grad, None, ptr, ptr, *[long_] * 6, ptr),
+                            bool(_signature(lib.romni_smallconv_vectorised, ctypes.c_int)()))
 
 
 _loaded: dict[str, object] = {}
 
 
+_failures: dict[str, str] = {}
+
+
 def _kernels(name: str, load: Callable[[], object]) -> object:
-    """``load()`` once per process; ``None`` where switched off or impossible (one warning, naming the cause)."""
-    if not _state["enabled"]:
-        return None
-    if name not in _loaded:
-        with _lock:
-            if name not in _loaded:
-                try:
-                    _loaded[name] = load()
-                except (NativeBuildError, OSError, AttributeError) as err:
-                    warnings.warn(f"romnistereo's C kernels ({name}.c) are unavailable, using the slower torch path: "
-                                  f"{err}", RuntimeWarning, stacklevel=3)
-                    _loaded[name] = None
+    """``load()`` once per process; ``None`` where impossible (one warning per kernel family, naming the cause)."""
+    try:
+        return _loaded[name]
+    except KeyError:
+        pass
+    with _lock:
+        if name not in _loaded:
+            try:
+                _loaded[name] = load()
+            except (NativeBuildError, OSError, AttributeError) as err:
+                _failures[name] = str(err)
+                warnings.warn(f"romnistereo's C kernels ({name}.c) are unavailable, using the reference path: {err}",
+                              RuntimeWarning, stacklevel=4)
+                _loaded[name] = None
     return _loaded[name]
 
 
+def failure(name: str) -> str | None:
+    """Why kernel family ``name`` (``"corr"``, ``"volumes"``, ``"smallconv"``, ``"winograd"``) did not load, or
+    ``None`` (loaded, or not tried yet)."""
+    return _failures.get(name)
+
+
+def forget_loaded() -> None:
+    """Forget every loaded or failed kernel family: the next use builds and loads again (after CC changed)."""
+    with _lock:
+        _loaded.clear()
+        _failures.clear()
+
+
 def winograd_kernels() -> WinogradKernels | None:
-    """The Winograd tile kernels, built and loaded on the first call (``None``: use the torch path)."""
+    """The Winograd tile kernels, built and loaded on the first call (``None``: use the reference path)."""
     return _kernels("winograd", _load_winograd)  # type: ignore[return-value]
 
 
 def volume_kernels() -> VolumeKernels | None:
-    """The blend backward kernel, built and loaded on the first call (``None``: use the torch path)."""
+    """The blend backward kernel, built and loaded on the first call (``None``: use the reference path)."""
     return _kernels("volumes", _load_volumes)  # type: ignore[return-value]
 
 
 def smallconv_kernels() -> SmallConvKernels | None:
-    """The 4-channel 3x3 conv kernels, built and loaded on the first call (``None``: no AVX2 + FMA build, or
-    switched off or impossible; use oneDNN)."""
+    """The 4-channel 3x3 conv kernels, built and loaded on the first call (``None``: impossible here; use oneDNN).
+    Check ``vectorised`` before preferring them to oneDNN."""
     return _kernels("smallconv", _load_smallconv)  # type: ignore[return-value]
 
 
 def corr_kernels() -> CorrKernels | None:
-    """The correlation lookup kernels, built and loaded on the first call (``None``: use the torch path)."""
+    """The correlation lookup kernels, built and loaded on the first call (``None``: use the reference path)."""
     return _kernels("corr", _load_corr)  # type: ignore[return-value]
 
 
