@@ -1,4 +1,4 @@
-"""The 4-channel 3x3 conv kernels (model/smallconv.py, native/smallconv.c) against F.conv2d, and their use."""
+"""The 4-channel 3x3 conv kernels (accel/smallconv.py, native/smallconv.c) against F.conv2d, and their use."""
 
 from __future__ import annotations
 
@@ -11,17 +11,15 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from romnistereo.accel import fastconv, native, smallconv
-from romnistereo.model import UnaryExtractor
+from romnistereo.accel import accelerate, native, smallconv
 from romnistereo.accel.native import build
+from romnistereo.model import UnaryExtractor
 
 
 @pytest.fixture
-def kernels() -> native.SmallConvKernels:
-    k = native.smallconv_kernels()
-    if k is None:
+def kernels() -> None:
+    if not native.smallconv_available():
         pytest.skip("no AVX2 + FMA build of smallconv.c here (no compiler, or another CPU)")
-    return k
 
 
 def _channels_last(*shape: int, seed: int) -> torch.Tensor:
@@ -33,7 +31,7 @@ def _channels_last(*shape: int, seed: int) -> torch.Tensor:
 @pytest.mark.parametrize(("n", "h", "w", "d"), [(1, 3, 2, 1), (2, 5, 7, 2), (1, 6, 5, 4), (2, 9, 31, 1),
                                                  (1, 8, 29, 3), (3, 12, 40, 4)])
 @pytest.mark.parametrize("with_bias", [True, False])
-def test_conv_and_gradients_match_conv2d(kernels: native.SmallConvKernels, n: int, h: int, w: int, d: int,
+def test_conv_and_gradients_match_conv2d(kernels: None, n: int, h: int, w: int, d: int,
                                          with_bias: bool) -> None:
     x = _channels_last(n, 4, h, w, seed=0).requires_grad_()
     weight = torch.randn(4, 4, 3, 3, generator=torch.Generator().manual_seed(1), requires_grad=True)
@@ -49,7 +47,7 @@ def test_conv_and_gradients_match_conv2d(kernels: native.SmallConvKernels, n: in
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-4)
 
 
-def test_no_grad_forward_matches_and_needs_no_graph(kernels: native.SmallConvKernels) -> None:
+def test_no_grad_forward_matches_and_needs_no_graph(kernels: None) -> None:
     x = _channels_last(2, 4, 10, 24, seed=4)
     weight, bias = torch.randn(4, 4, 3, 3), torch.randn(4)
     with torch.no_grad():
@@ -58,7 +56,7 @@ def test_no_grad_forward_matches_and_needs_no_graph(kernels: native.SmallConvKer
     torch.testing.assert_close(out, F.conv2d(x, weight, bias, 1, 2, 2), rtol=1e-5, atol=1e-5)
 
 
-def test_supports_only_its_layers(kernels: native.SmallConvKernels, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_supports_only_its_layers(kernels: None, monkeypatch: pytest.MonkeyPatch) -> None:
     conv = torch.nn.Conv2d(4, 4, 3, padding=2, dilation=2)
     x = _channels_last(1, 4, 8, 8, seed=5)
     assert smallconv.supports(x, conv)
@@ -67,14 +65,22 @@ def test_supports_only_its_layers(kernels: native.SmallConvKernels, monkeypatch:
     assert not smallconv.supports(x, torch.nn.Conv2d(4, 4, 3, padding=1, dilation=2))  # not "same"
     assert not smallconv.supports(x, torch.nn.Conv2d(4, 4, 3, stride=2, padding=1))
     assert not smallconv.supports(_channels_last(1, 8, 8, 8, seed=6), torch.nn.Conv2d(8, 8, 3, padding=1))
-    monkeypatch.setitem(fastconv._state, "enabled", False)  # ROMNI_FAST_CONV=0
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert not smallconv.supports(x, conv)
+    # No compiler: one warning, then the reference conv.
+    monkeypatch.setattr(build, "_loaded", {})
+    monkeypatch.setattr(build, "_failures", {})
+    monkeypatch.setattr(build, "default_compiler", lambda: "/nonexistent/cc")
+    with pytest.warns(RuntimeWarning, match=r"\(smallconv\.c\).*reference path"):
+        assert not smallconv.supports(x, conv)
     assert not smallconv.supports(x, conv)
 
 
-def test_extractor_at_c4_takes_the_kernels_with_the_same_gradients(kernels: native.SmallConvKernels,
+def test_extractor_at_c4_takes_the_kernels_with_the_same_gradients(kernels: None,
                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     torch.manual_seed(0)
     ext = UnaryExtractor(4).train()
+    assert "extractor.conv_bn_relu" in accelerate(ext)
     images = torch.randn(2, 1, 40, 48, generator=torch.Generator().manual_seed(7))
     calls = []
     real = smallconv.conv3x3

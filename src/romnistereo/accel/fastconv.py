@@ -9,22 +9,27 @@ the output's scale); test-mode predictions stay within the model's tolerance aga
 
 What. :func:`conv2d` is ``F.conv2d`` (stride 1, no dilation, one group) taking those paths, and one more for the
 backward pass (convs of one input channel get an im2col weight gradient, :class:`_SingleInputConv`), where it
-can: CPU, float32, no autocast to a lower precision, at least :data:`MIN_PIXELS` output pixels, not switched off
-(``ROMNI_FAST_CONV=0`` or :func:`set_fast_conv`); Winograd also needs a 3x3 kernel, at least
-:data:`MIN_OUT_CHANNELS` outputs and NNPACK (present and initialised). Anything else, or an NNPACK error (then it
-is switched off for the process with a warning), is ``F.conv2d``. Gradients: the input gradient is again a
-Winograd conv (of the output gradient with the flipped, transposed kernel); the weight gradient of a conv with
-at least :data:`WINOGRAD_WGRAD_MIN_CHANNELS` inputs and outputs is a Winograd F(3x3, 6x6) product
-(:func:`winograd_weight_grad`, 1.4-1.9x faster than oneDNN's there; its tile transforms are C kernels, see
-:mod:`romnistereo.accel.native`, ``ROMNI_NATIVE=0`` for torch ops), other weight gradients and the bias gradient
-come from PyTorch's ``convolution_backward``. The backward of a 1x1 conv is two matrix products
-(:class:`_PointwiseConv`); a conv of one input channel (any stride) gets an im2col weight gradient.
+can: CPU, float32, no autocast to a lower precision, at least :data:`MIN_PIXELS` output pixels; Winograd also
+needs a 3x3 kernel, at least :data:`MIN_OUT_CHANNELS` outputs and NNPACK (:func:`winograd_enabled`). Anything
+else, or an NNPACK error (then NNPACK is off for the process, with a warning), is ``F.conv2d``. Whether a model
+calls this module at all is decided once, by :func:`romnistereo.accel.accelerate`. Gradients: the input gradient
+is again a Winograd conv (of the output gradient with the flipped, transposed kernel); the weight gradient of a
+conv with at least :data:`WINOGRAD_WGRAD_MIN_CHANNELS` inputs and outputs is a Winograd F(3x3, 6x6) product
+(:func:`winograd_weight_grad`, 1.4-1.9x faster than oneDNN's there; its tile transforms are the operator
+``romni::winograd_tiles`` of :mod:`romnistereo.accel.native` where it builds, else torch ops), other weight
+gradients and the bias gradient come from PyTorch's ``convolution_backward``. The backward of a 1x1 conv is two
+matrix products (:class:`_PointwiseConv`); a conv of one input channel (any stride) gets an im2col weight gradient.
+
+NNPACK is reached through torch's private bindings (``torch._nnpack_available``,
+``torch._nnpack_spatial_convolution``), used only here and only for the torch versions in
+:data:`NNPACK_TORCH_VERSIONS`; outside them :func:`winograd_enabled` is False (one warning) and the convs take
+the reference path.
 """
 
 from __future__ import annotations
 
 import functools
-import os
+import re
 import threading
 import warnings
 
@@ -34,33 +39,40 @@ from torch import Tensor
 
 from romnistereo.accel import native
 
-_state = {"enabled": os.environ.get("ROMNI_FAST_CONV", "1").lower() not in ("0", "false", "off", "no"),
-          "ready": None}
+#: The torch versions [first, end) whose private NNPACK bindings this module was tested with.
+NNPACK_TORCH_VERSIONS = ((2, 4), (2, 14))
+
+_state: dict[str, bool | None] = {"ready": None}
 _lock = threading.Lock()
 
 
-def set_fast_conv(enabled: bool) -> None:
-    """Switch the fast paths on or off for this process (on by default; ``ROMNI_FAST_CONV=0`` starts them off)."""
-    _state["enabled"] = bool(enabled)
+def _torch_version(version: str) -> tuple[int, int]:
+    """(major, minor) of a torch version string ("2.13.0+cpu" -> (2, 13)); (0, 0) where it does not parse."""
+    match = re.match(r"(\d+)\.(\d+)", version)
+    return (int(match[1]), int(match[2])) if match else (0, 0)
 
 
-def fast_conv_enabled() -> bool:
-    """Whether :func:`conv2d` may take its fast paths."""
-    return bool(_state["enabled"])
+def _nnpack_ready() -> bool:
+    first, end = NNPACK_TORCH_VERSIONS
+    if not first <= _torch_version(str(torch.__version__)) < end:
+        warnings.warn(f"torch {torch.__version__} is outside the versions whose private NNPACK API romnistereo was "
+                      f"tested with (>= {first[0]}.{first[1]}, < {end[0]}.{end[1]}): no Winograd convs, using the "
+                      "reference path", RuntimeWarning, stacklevel=4)
+        return False
+    try:
+        # _nnpack_available() also initialises NNPACK; without it every NNPACK call fails.
+        return bool(torch._nnpack_available())
+    except Exception:  # noqa: BLE001 - a build without the op
+        return False
 
 
 def winograd_enabled() -> bool:
-    """Whether :func:`conv2d` may use NNPACK (enabled, compiled in and initialised)."""
-    if not _state["enabled"]:
-        return False
+    """Whether :func:`conv2d` may use NNPACK's Winograd convs: a tested torch version, NNPACK compiled in and
+    initialised, and no NNPACK error so far in this process (decided on the first call)."""
     if _state["ready"] is None:
         with _lock:
             if _state["ready"] is None:
-                try:
-                    # _nnpack_available() also initialises NNPACK; without it every NNPACK call fails.
-                    _state["ready"] = bool(torch._nnpack_available())
-                except Exception:  # noqa: BLE001 - a build without the op
-                    _state["ready"] = False
+                _state["ready"] = _nnpack_ready()
     return bool(_state["ready"])
 
 
@@ -151,42 +163,35 @@ def winograd_weight_grad(x: Tensor, grad: Tensor, padding: tuple[int, int]) -> T
     (X: the 8x8 input tile under a 6x6 output tile): the tile transforms are separable products, the sum over
     tiles is a batched product per transform point (64 GEMMs [O, tiles] x [tiles, I], accumulated over chunks of
     :data:`WINOGRAD_WGRAD_TILE_ROWS` tile rows): ~5x fewer multiplications than the direct sum. The transforms are
-    the C kernels of :mod:`romnistereo.accel.native` where they load (float32 CPU), else torch ops. Rounding:
-    relative error ~1e-5 of the gradient's scale (fp32)."""
+    the operator ``romni::winograd_tiles`` where it builds (float32 CPU), else torch ops. Rounding: relative error
+    ~1e-5 of the gradient's scale (fp32)."""
     o, i = grad.shape[1], x.shape[1]
     a, bt, kg = _winograd_transforms(x.dtype, x.device)
     m = x.new_zeros(64, o, i)
-    kernels = native.winograd_kernels() if x.device.type == "cpu" and x.dtype == torch.float32 else None
-    if kernels is not None and grad.dtype == torch.float32:
-        _tile_products_native(kernels, x.contiguous(), grad.contiguous(), padding, m)
+    if (x.device.type == "cpu" and x.dtype == torch.float32 and grad.device.type == "cpu"
+            and grad.dtype == torch.float32 and native.winograd_available()):
+        _tile_products_native(x.contiguous(), grad.contiguous(), padding, m)
     else:
         _tile_products_torch(x, grad, padding, a, bt, m)
     return torch.mm(kg, m.view(64, o * i)).view(3, 3, o, i).permute(2, 3, 0, 1).contiguous()
 
 
-def _tile_products_native(kernels: native.WinogradKernels, x: Tensor, grad: Tensor, padding: tuple[int, int],
-                          m: Tensor) -> None:
-    """Adds sum over tiles of (A dY A^T) * (B^T X B) into m [64, O, I], the transforms by the C kernels; x, grad
-    contiguous float32 CPU. The channels of each chunk are split over torch's intra-op thread count."""
-    b, i, h, w = x.shape
+def _tile_products_native(x: Tensor, grad: Tensor, padding: tuple[int, int], m: Tensor) -> None:
+    """Adds sum over tiles of (A dY A^T) * (B^T X B) into m [64, O, I], the transforms by the operator
+    ``romni::winograd_tiles`` (it splits the channels over torch's intra-op thread count); x [B, I, H, W], grad
+    [B, O, Ho, Wo] contiguous float32 CPU."""
+    b, i = x.shape[:2]
     o, ho, wo = grad.shape[1:]
-    ph, pw = padding
     ty, tx = -(-ho // 6), -(-wo // 6)
     rows_max = min(WINOGRAD_WGRAD_TILE_ROWS, ty)
+    # One pair of buffers for all chunks: fresh ones per chunk cost page faults.
     ubuf = x.new_empty(64 * o * b * rows_max * tx)
     vbuf = x.new_empty(64 * i * b * rows_max * tx)
     for y0 in range(0, ty, WINOGRAD_WGRAD_TILE_ROWS):
         rows = min(WINOGRAD_WGRAD_TILE_ROWS, ty - y0)
         tiles = b * rows * tx
         u, v = ubuf[: 64 * o * tiles].view(64, o, tiles), vbuf[: 64 * i * tiles].view(64, i, tiles)
-
-        def part(k: int, n: int, y0: int = y0, rows: int = rows, u: Tensor = u, v: Tensor = v) -> int:
-            return kernels.input_tiles(x.data_ptr(), b, i, h, w, ph, pw, y0, rows, tx, *native.share(i, k, n),
-                                       v.data_ptr()) | kernels.grad_tiles(
-                grad.data_ptr(), b, o, ho, wo, y0, rows, tx, *native.share(o, k, n), u.data_ptr())
-
-        if any(native.run_parts(part, min(i, o))):
-            raise MemoryError("the Winograd tile kernel could not allocate its scratch buffer")
+        native.winograd_tiles_(x, grad, padding, y0, rows, u, v)
         m.baddbmm_(u, v.transpose(1, 2))
 
 
@@ -221,14 +226,13 @@ def _tile_products_torch(x: Tensor, grad: Tensor, padding: tuple[int, int], a: T
 
 def cpu_float32_allowed(x: Tensor, weight: Tensor) -> bool:
     """Whether a CPU fast path may run a conv of ``weight`` on ``x`` at all: float32 [B, C, H, W] input and
-    weight on the CPU, no autocast to a lower precision, the fast paths on (whatever the size)."""
+    weight on the CPU, no autocast to a lower precision (whatever the size)."""
     return (
         x.device.type == "cpu"
         and x.dtype == torch.float32
         and weight.dtype == torch.float32
         and x.dim() == 4
         and not (torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") != torch.float32)
-        and _state["enabled"]
     )
 
 
