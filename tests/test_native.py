@@ -240,3 +240,22 @@ def test_a_forked_child_starts_without_the_parents_thread_pools() -> None:
     os.kill(pid, 9)
     os.waitpid(pid, 0)
     pytest.fail("the forked child hung")
+
+
+def test_nnpack_outside_the_tested_torch_versions_is_unavailable(monkeypatch: pytest.MonkeyPatch) -> None:
+    """NNPACK's private torch bindings are used only for the torch versions fastconv was tested with: elsewhere
+    winograd_enabled() says False (one warning) and conv2d is torch's own conv."""
+    assert fastconv._torch_version("2.13.0+cpu") == (2, 13)
+    assert fastconv._torch_version("2.14.0a0+git1234") == (2, 14)
+    assert fastconv._torch_version("unknown") == (0, 0)
+    monkeypatch.setattr(fastconv, "NNPACK_TORCH_VERSIONS", ((1, 0), (1, 1)))
+    monkeypatch.setitem(fastconv._state, "ready", None)
+    with pytest.warns(RuntimeWarning, match=r"outside the versions .*\(>= 1\.0, < 1\.1\).*reference path"):
+        assert not fastconv.winograd_enabled()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert not fastconv.winograd_enabled()  # decided once
+    torch.manual_seed(0)
+    x, w = torch.randn(1, 16, 48, 64), torch.randn(64, 16, 3, 3)  # Winograd-sized
+    assert not fastconv.would_use_winograd(x, w)
+    assert torch.equal(fastconv.conv2d(x, w, None, 1), torch.nn.functional.conv2d(x, w, None, padding=1))
