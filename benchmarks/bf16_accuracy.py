@@ -35,6 +35,7 @@ from romnistereo.accel import accelerate
 from romnistereo.data.datamodule import SyntheticDataModule
 from romnistereo.metrics import OmniMVSMetrics
 from romnistereo.model import RomniStereo, build_model_from_checkpoint
+from romnistereo.training.network import build_network
 from romnistereo.synth import PresetRenderer
 
 #: Issue 6's bound on how far bf16 may move the test metrics (MAE and >1, both in % of N).
@@ -76,7 +77,7 @@ def _load_run(run_dir: Path) -> tuple[Any, dict[str, Any], Any]:
 
 
 def _run_model(ckpt: Any, net_cfg: Any, precision: str) -> RomniStereo:
-    model = instantiate(net_cfg, precision=precision)
+    model, _ = build_network(net_cfg, precision=precision)
     model.load_state_dict({k[len("net."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("net.")})
     return model.eval()
 

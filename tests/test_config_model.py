@@ -14,9 +14,9 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from hydra.errors import InstantiationException, MissingConfigException
-from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from romnistereo.training.network import build_network
 from romnistereo.model import AdaptiveContext, AllWeighting, Interleaving, OppositeAdaptive, RomniStereo, ZeroContext
 
 CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
@@ -38,7 +38,7 @@ def compose_model(overrides: list[str] | None = None) -> DictConfig:
 
 def build(overrides: list[str]) -> tuple[DictConfig, RomniStereo]:
     cfg = compose_model(TINY + overrides)
-    model = instantiate(cfg.model)
+    model, _ = build_network(cfg.model)
     assert isinstance(model, RomniStereo)
     return cfg, model
 
@@ -65,7 +65,7 @@ def test_defaults_are_the_official_full_model(hydra_conf: None) -> None:
     assert cfg.model.base_channel == 4 and cfg.model.iters == 12 and cfg.model.num_invdepth == 192
     assert cfg.model.corr_levels == 4 and cfg.model.corr_radius == 4
     assert cfg.model.mixed_precision is False and cfg.model.seam_padding == "zeros"
-    model = instantiate(cfg.model)
+    model, _ = build_network(cfg.model)
     assert sum(p.numel() for p in model.parameters()) == 283_530  # the official RomniStereo_4
 
 
@@ -137,6 +137,6 @@ def test_train_config_selects_this_model(hydra_conf: None) -> None:
         pytest.skip(f"conf/train.yaml does not compose yet (outside the model group): {str(err).splitlines()[0]}")
     unresolved = OmegaConf.to_container(cfg.model, resolve=False)
     assert unresolved == OmegaConf.to_container(compose_model(overrides).model, resolve=False)
-    model = instantiate(cfg.model, base_channel=2)
+    model, _ = build_network(cfg.model, base_channel=2)
     assert isinstance(model.volume_gen, Interleaving) and isinstance(model.context, ZeroContext)
     assert model.num_invdepth == cfg.model.num_invdepth

@@ -1,4 +1,4 @@
-# The RomniStereo network (romnistereo.model.RomniStereo). Build with hydra.utils.instantiate(cfg.model).
+# The RomniStereo network (romnistereo.model.RomniStereo); romnistereo.training.network.build_network(cfg.model) builds it and reads model.backend.
 # Paper ablation rows (Table III), as command-line overrides of this default (= row 5, the full model):
 #   1 opposite interleaving:  model/volume_generator=interleaving
 #   2 all-weighting:          model/volume_generator=all_weighting

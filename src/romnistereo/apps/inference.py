@@ -21,7 +21,6 @@ from typing import Any, TypeVar
 
 import torch
 from hydra.errors import HydraException
-from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 from torch import nn
@@ -37,6 +36,7 @@ from romnistereo.model.official import (
     load_state_dict_checked,
 )
 from romnistereo.training.lineage import read_lightning_state
+from romnistereo.training.network import build_network
 
 log = logging.getLogger(__name__)
 
@@ -138,7 +138,7 @@ def _load_lightning(path: Path, device: torch.device) -> tuple[nn.Module, Infere
             f"{path}: the checkpoint's hyper-parameters hold no network config ('net' with '_target_'); "
             "it was not written by romni-train (RomniStereoModule)"
         )
-    net = instantiate({k: v for k, v in net_cfg.items() if k != "backend"})
+    net, _ = build_network(net_cfg)
     load_state_dict_checked(net, state, str(path))
     data_spec = dict(hparams.get("data_spec") or {})
     spec = InferenceSpec(

@@ -10,14 +10,14 @@ from typing import Any
 
 import lightning as L
 import torch
-from hydra.utils import instantiate
 from lightning.pytorch.utilities import rank_zero_warn
 from omegaconf import DictConfig, OmegaConf
 from torch import Tensor, nn
 
-from romnistereo.accel import BACKENDS, accelerate
+from romnistereo.accel import accelerate
 from romnistereo.metrics import OmniMVSMetrics
 from romnistereo.model.loss import sequence_loss
+from romnistereo.training.network import build_network
 
 METRIC_NAMES = (">1", ">3", ">5", "MAE", "RMS")
 
@@ -99,10 +99,7 @@ class RomniStereoModule(L.LightningModule):
                                    "pct_start": pct_start, "loss_gamma": loss_gamma, "train_iters": train_iters,
                                    "eval_iters": eval_iters, "nonfinite_loss": nonfinite_loss, "freeze_bn": freeze_bn,
                                    "data_spec": dict(data_spec or {})})
-        self.backend = str(net_cfg.get("backend", "auto"))
-        if self.backend not in BACKENDS:
-            raise ValueError(f"model.backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
-        self.net: nn.Module = instantiate({k: v for k, v in net_cfg.items() if k != "backend"})
+        self.net, self.backend = build_network(net_cfg)
         #: The accelerations applied to the network for the device it runs on (see ``backend``).
         self.accelerations: list[str] = []
         self.num_invdepth = int(self.net.num_invdepth)
