@@ -95,6 +95,9 @@ def test_fit_checkpoint_eval_reproduces_metrics(tiny_dataset: Callable[..., Path
     saved = yaml.safe_load((run_dir / "config.yaml").read_text())
     assert saved["model"]["base_channel"] == 3 and saved["data"]["train_sets"] == ["tiny"]  # the overrides
     assert (run_dir / "csv" / "metrics.csv").is_file()
+    # The accelerations of the default backend on this CPU, as the run applied them.
+    timing = json.loads((run_dir / "timing.json").read_text())
+    assert timing["backend"] == "auto" and "cost_volume.fused" in timing["accelerations"]
 
     # Test the saved checkpoint again with a fresh module and trainer: the same numbers.
     module = RomniStereoModule.load_from_checkpoint(run_dir / "checkpoints" / "last.ckpt")
@@ -146,6 +149,14 @@ def test_resume_continues_from_the_saved_step(tiny_dataset: Callable[..., Path],
     assert json.loads((run_dir / "metrics.json").read_text())["tiny"]["MAE"] >= 0
     # The optimizer and schedule resumed: the LR at the end is the one-cycle value after 12 of 112 steps.
     assert final["lr_schedulers"][0]["last_epoch"] == 12
+
+
+def test_reference_backend_runs_and_is_recorded(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
+    cfg = compose_train(tiny_dataset().parent, tmp_path / "run", "model.backend=reference", "trainer.max_epochs=1")
+    run_dir = train_app.run(cfg)
+    timing = json.loads((run_dir / "timing.json").read_text())
+    assert timing["backend"] == "reference" and timing["accelerations"] == []
+    assert yaml.safe_load((run_dir / "config.yaml").read_text())["model"]["backend"] == "reference"
 
 
 def test_resume_without_checkpoint_is_an_error(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:

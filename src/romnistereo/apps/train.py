@@ -161,6 +161,10 @@ def _run(cfg: DictConfig) -> Path:
                                         "lineage/parent_sha256": lineage["parent_sha256"]})
 
     trainer.fit(module, datamodule=datamodule, ckpt_path=str(resume_ckpt) if resume_ckpt else None)
+    if trainer.is_global_zero:
+        # The accelerations training ran with (the test's timing below adds its own numbers to the same record).
+        (run_dir / TIMING_FILE).write_text(json.dumps({"backend": module.backend,
+                                                       "accelerations": module.accelerations}, indent=2))
 
     if cfg.get("test", True) and datamodule.test_names:
         trainer.test(module, datamodule=datamodule)
