@@ -7,7 +7,7 @@
 WEIGHTS: an official-format checkpoint (``save_official_checkpoint``), evaluated on a synthetic preset at 64x256,
 N = 64. RUN_DIR: a ``romni-train`` run folder (its ``checkpoints/last.ckpt`` and ``config.yaml``): the model and
 its own test sets (the main job's synthetic default) as it was trained. Prints the metrics of each mode and the
-differences; the target of issue 6 is |dMAE| <= 0.02 and |d>1| <= 0.2.
+differences against the bounds |dMAE| <= 0.02 and |d>1| <= 0.2.
 
 ``--emulate-bf16`` is for CPUs without bf16 units, where oneDNN emulates bf16 convs ~100x slower than fp32: the
 bf16 mode's matrix products and convolutions (the ops autocast runs in bf16) are computed in fp32 from their bf16
@@ -38,7 +38,7 @@ from romnistereo.model import RomniStereo, build_model_from_checkpoint
 from romnistereo.training.network import build_network
 from romnistereo.synth import PresetRenderer
 
-#: Issue 6's bound on how far bf16 may move the test metrics (MAE and >1, both in % of N).
+#: How far bf16 may move the test metrics (MAE and >1, both in % of N) to count as accurate enough.
 MAE_TARGET, GT1_TARGET = 0.02, 0.2
 
 #: The products autocast runs in bf16 on CPU, as they reach the dispatcher.

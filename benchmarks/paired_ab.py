@@ -1,6 +1,6 @@
 """Paired in-process A/B of our accelerations: the paper-size C = 4 training step (or inference) with one switch
 on and off, alternated in one process and interleaved with the official step, so that both halves of a pair see
-the same phase of the machine (BENCHMARKS.md: between processes timings vary by 10-40 %).
+the same phase of the machine (separate processes see different phases: BENCHMARKS.md, Method).
 
     python benchmarks/paired_ab.py --reference-repo PATH [--switch backend] [--kind train] [--rounds 8]
 
@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-# Passive OpenMP waiting before torch starts its thread pool (BENCHMARKS.md, session 7: A/Bs without it are invalid).
+# Passive OpenMP waiting before torch starts its thread pool: spinning OpenMP workers take the cores NNPACK needs.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402

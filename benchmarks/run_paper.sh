@@ -7,7 +7,7 @@ ref=(); [[ -n "${1:-}" ]] && ref=(--reference-repo "$1")
 weights=(); [[ -n "${2:-}" ]] && weights=(--weights "$2")
 romni-bench --size paper "${ref[@]}" "${weights[@]}" --omp-passive --repeats 3 --stages \
   --cases infer_C4,infer_C8,infer_C32,infer_C4_bf16,train_step_C4,train_step_C4_keepall,train_step_C4_lowmem,sweep_grid,dataloader \
-  --json "$here/results/paper.json"
+  --backend auto,reference --json "$here/results/paper_size_all_cases_cpu.json"
 # Slow on CPUs without bf16 units (oneDNN emulates bf16 at ~3 GFLOP/s): one repeat.
 romni-bench --size paper "${ref[@]}" --omp-passive --repeats 1 --cases infer_C64,infer_C32_bf16 \
-  --json "$here/results/paper_slow.json"
+  --json "$here/results/paper_size_slow_cases_cpu.json"

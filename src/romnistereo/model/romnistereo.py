@@ -51,7 +51,7 @@ def _autocast(enabled: bool, device: torch.device) -> contextlib.AbstractContext
 
 
 def _recompute_level(recompute: str, checkpoint_updates: bool | None, recompute_cheap: bool | None) -> str:
-    """The ``recompute`` level, from the deprecated booleans where one is given (configs written before it)."""
+    """The ``recompute`` level, from the deprecated booleans where one is given (older configs)."""
     for name, flag in (("checkpoint_updates", checkpoint_updates), ("recompute_cheap", recompute_cheap)):
         if flag is not None and not isinstance(flag, bool):
             raise TypeError(f"{name} must be true or false (config key model.{name}), got {flag!r}")
@@ -103,7 +103,7 @@ class RomniStereo(nn.Module):
             :mod:`romnistereo.model.recompute`); 'cheap' also the hidden layers of the residual and mask heads
             (2C -> 128 3x3); 'all' each recurrent iteration's update block, the cost volume and the extractor.
             Peak memory and step time of each level: BENCHMARKS.md ("training memory").
-        checkpoint_updates, recompute_cheap: deprecated booleans (configs before ``recompute``): when given,
+        checkpoint_updates, recompute_cheap: deprecated booleans of older configs: when given,
             they set ``recompute`` to 'all' (``checkpoint_updates``), else 'cheap' or 'none'
             (``recompute_cheap``), as they meant.
     """

@@ -336,9 +336,8 @@ def _random_object(rng: np.random.Generator, center: np.ndarray, bound: float, d
 
 
 #: Angular pitch (rad, ~46 deg) of the omnithings layout's direction cells; an object fits inside its cell. Objects
-#: this large span ~16 px of the main job's 32x128 panorama: with the ~24 deg cells of generator 1.2 they spanned
-#: ~7 px, boundaries held much of the error (a perfect 16x64 estimate upsampled scored 0.29 of the constant
-#: predictor) and a 6-minute CPU training learned no stereo from them.
+#: this large span ~16 px of the main job's 32x128 panorama, so that object boundaries (where a 16x64 estimate,
+#: upsampled, must err) hold a small part of the error and a short CPU training can learn to match.
 OMNITHINGS_CELL = 0.8
 #: An object spans about one base period of a material made for its distance: its texture is this many times finer,
 #: so that it carries matchable detail down to the 1/8 scale (4x finer faded out there under the band limit).
