@@ -1,4 +1,6 @@
-/* The correlation pyramid's lookup and its gradient (romnistereo.model.corr), one pass over the pixels.
+/* The correlation pyramid's lookup and its gradient (romnistereo.accel.corr), one pass over the pixels. Called
+ * through the operators romni::corr_lookup and romni::corr_lookup_backward (ops.py), which check the shapes,
+ * layouts and dtypes, that every level with its zero planes lies inside P and that the samples fit MAX_CHANNELS.
  *
  * flat [N, P]: every pixel's pyramid row (N = B * h * w pixels; level l's planes at first[l] .. first[l] + n_l - 1,
  * framed by a zero plane on either side); pos [N]: the estimate in level-0 planes. Level l is sampled at

@@ -10,7 +10,8 @@
  * Layouts: x, out, g [rows = n * h, w, 4] (NHWC); the forward weights wt [9 taps (ky, kx)][4 in][4 out]; the input
  * gradient is this forward conv of the output gradient with the flipped, transposed weights (the caller builds
  * them). Each call takes output rows r_lo .. r_hi - 1 of the n * h, so that callers split them over threads.
- * Without AVX2 + FMA the scalar loops run (romni_smallconv_vectorised() says which). */
+ * Without AVX2 + FMA the scalar loops run (romni_smallconv_vectorised() says which). Called through the operators
+ * romni::smallconv3x3 and romni::smallconv3x3_weight_grad (ops.py), which check the shapes and layouts. */
 #include <string.h>
 
 #if defined(__AVX2__) && defined(__FMA__)

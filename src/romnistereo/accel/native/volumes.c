@@ -1,4 +1,5 @@
-/* The backward pass of one opposite adaptive blend (romnistereo.model.generators._OppositeVolumes), fused.
+/* The backward pass of one opposite adaptive blend (romnistereo.accel.volumes._OppositeVolumes), fused. Called
+ * through the operator romni::blend_backward (ops.py), which checks the shapes, layouts and dtypes and C.
  *
  * A blend at point p: out = w * (S_1 - S_2) + S_2, w = sigmoid(w2 . h + b2), h = relu(P_1 + P_2 + b1), with the
  * forward pass's diff = S_1 - S_2, hidden = h [points, C] and weight = w [points] saved. The gradient of out is

@@ -9,7 +9,8 @@
  * Layouts (float32, contiguous): x [B, C, H, W], g [B, O, Ho, Wo]; outputs v [64, C, T] and u [64, O, T] with
  * T = B * rows * tx tiles, tile t = (b * rows + r) * tx + k (tile row y0 + r, tile column k), transform point
  * p = i * 8 + j. Channels c_lo .. c_hi only, so that callers split the channels over threads.
- * Returns 0, or 1 when the scratch buffer cannot be allocated. */
+ * Returns 0, or 1 when the scratch buffer cannot be allocated. Called through the operator romni::winograd_tiles
+ * (ops.py), which checks the shapes, layouts and that u and v hold the band's tiles. */
 #include <stdlib.h>
 #include <string.h>
 
