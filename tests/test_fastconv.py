@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from romnistereo.accel import fastconv, native
 
 
-def test_fast_convs_match_torch() -> None:
+def test_fast_convs_match_torch(monkeypatch: pytest.MonkeyPatch) -> None:
     torch.manual_seed(0)
     x = torch.randn(1, 16, 48, 64, requires_grad=True)  # 3072 px >= MIN_PIXELS
     for cout, pad in ((64, (1, 1)), (64, (1, 0)), (1, (1, 1))):
@@ -24,13 +24,10 @@ def test_fast_convs_match_torch() -> None:
         exp = torch.autograd.grad(ref, [x, w, b], g)
         for a, e in zip(got, exp):
             torch.testing.assert_close(a / e.abs().max(), e / e.abs().max(), rtol=0, atol=5e-5)
-    # Switched off: exactly torch's conv.
-    fastconv.set_fast_conv(False)
-    try:
-        w = torch.randn(64, 16, 3, 3)
-        assert torch.equal(fastconv.conv2d(x, w, None, 1), F.conv2d(x, w, None, padding=1))
-    finally:
-        fastconv.set_fast_conv(True)
+    # Without NNPACK (absent, or a torch outside the tested versions): exactly torch's conv.
+    monkeypatch.setitem(fastconv._state, "ready", False)
+    w = torch.randn(64, 16, 3, 3)
+    assert torch.equal(fastconv.conv2d(x, w, None, 1), F.conv2d(x, w, None, padding=1))
 
 
 @pytest.mark.parametrize("batch", [1, 2])
@@ -104,8 +101,13 @@ def test_winograd_weight_gradient_matches_the_direct_one(pad: tuple[int, int], t
     """Batch 2, sizes that are no multiple of the 6x6 tiles, asymmetric padding, the 3 tile rows in chunks of 1, 2
     (the last one ragged) and 4, the tile transforms in C and in torch ops: against a float64 reference."""
     monkeypatch.setattr(fastconv, "WINOGRAD_WGRAD_TILE_ROWS", tile_rows)
-    monkeypatch.setitem(native.build._state, "enabled", transforms == "native")
-    if transforms == "native" and native.winograd_kernels() is None:
+    if transforms == "torch":  # as without a C compiler: the torch-op transforms, after one warning
+        monkeypatch.setattr(native.build, "_loaded", {})
+        monkeypatch.setattr(native.build, "_failures", {})
+        monkeypatch.setattr(native.build, "default_compiler", lambda: "/nonexistent/cc")
+        with pytest.warns(RuntimeWarning, match="winograd"):
+            assert not native.winograd_available()
+    elif not native.winograd_available():
         pytest.skip("the C kernels do not build here (no C compiler)")
     torch.manual_seed(0)
     x = torch.randn(2, 48, 13, 29)
