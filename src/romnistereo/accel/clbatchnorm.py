@@ -1,10 +1,10 @@
 """Training-mode BatchNorm for channels-last feature maps with few channels (the extractor's, CPU).
 
-Why. With 4-16 channels oneDNN's channels-last convs run forward + backward ~1.5x faster than NCHW ones on CPU,
-but PyTorch's channels-last BatchNorm kernels vectorise over the channels, so with 4 of them they run ~6x slower
-than the NCHW kernels (4 x 4 x 384x400: forward 23 vs 4 ms, backward 29 vs 2 ms). Here the per-channel sums and
-scalings run on a view of the [N, H, W, C] memory as rows of ``k * C`` values (k pixels), with the per-channel
-vectors tiled k times: every pass is then a plain vectorised pass over contiguous memory.
+Why. With 4-16 channels oneDNN's channels-last convs run forward + backward faster than NCHW ones on CPU, but
+PyTorch's channels-last BatchNorm kernels vectorise over the channels, so with 4 of them they run several times
+slower than the NCHW kernels (BENCHMARKS.md, "Kernel measurements"). Here the per-channel sums and scalings run
+on a view of the [N, H, W, C] memory as rows of ``k * C`` values (k pixels), with the per-channel vectors tiled k
+times: every pass is then a plain vectorised pass over contiguous memory.
 
 Same statistics as ``nn.BatchNorm2d`` in training (biased variance to normalise, unbiased for the running
 variance, the module's momentum or cumulative average); the variance is computed from centred values (two passes),

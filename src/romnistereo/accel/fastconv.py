@@ -2,10 +2,11 @@
 
 Why. With batch size 1 PyTorch routes every CPU conv to oneDNN's direct algorithm (it only picks NNPACK from
 batch 16 on). The update block's 3x3 convs (128->127, 64->64, ...) at 1/2 resolution are ~95 % of the model's
-arithmetic; on this AVX2 CPU NNPACK's Winograd F(6x6, 3x3) kernels run them 2-3.8x faster than oneDNN, and the
-residual head's single-output 3x3 conv, which oneDNN runs ~5x below its normal rate, is 4x faster as a 1x1 conv
-to its 9 taps plus a shifted sum (BENCHMARKS.md). Both change the rounding only (Winograd: relative error ~1e-5 of
-the output's scale); test-mode predictions stay within the model's tolerance against the official code.
+arithmetic; NNPACK's Winograd F(6x6, 3x3) kernels run them several times faster than oneDNN's direct ones, and the
+residual head's single-output 3x3 conv, which oneDNN runs far below its normal rate, is several times faster as a
+1x1 conv to its 9 taps plus a shifted sum (BENCHMARKS.md, "Kernel measurements"). Both change the rounding only
+(Winograd: relative error ~1e-5 of the output's scale); test-mode predictions stay within the model's tolerance
+against the official code.
 
 What. :func:`conv2d` is ``F.conv2d`` (stride 1, no dilation, one group) taking those paths, and one more for the
 backward pass (convs of one input channel get an im2col weight gradient, :class:`_SingleInputConv`), where it
@@ -15,7 +16,7 @@ else, or an NNPACK error (then NNPACK is off for the process, with a warning), i
 calls this module at all is decided once, by :func:`romnistereo.accel.accelerate`. Gradients: the input gradient
 is again a Winograd conv (of the output gradient with the flipped, transposed kernel); the weight gradient of a
 conv with at least :data:`WINOGRAD_WGRAD_MIN_CHANNELS` inputs and outputs is a Winograd F(3x3, 6x6) product
-(:func:`winograd_weight_grad`, 1.4-1.9x faster than oneDNN's there; its tile transforms are the operator
+(:func:`winograd_weight_grad`, faster than oneDNN's there; its tile transforms are the operator
 ``romni::winograd_tiles`` of :mod:`romnistereo.accel.native` where it builds, else torch ops), other weight
 gradients and the bias gradient come from PyTorch's ``convolution_backward``. The backward of a 1x1 conv is two
 matrix products (:class:`_PointwiseConv`); a conv of one input channel (any stride) gets an im2col weight gradient.
@@ -86,15 +87,14 @@ def _disable(err: Exception) -> None:
 #: Feature maps with fewer pixels (batch x h x w) stay on torch's default path: the absolute gain there is below
 #: a millisecond per conv, and small inputs (unit tests, comparisons) keep oneDNN's rounding.
 MIN_PIXELS = 2048
-#: Convs with fewer output channels stay on the default path: NNPACK gains nothing there (16 -> 16 at 80x320:
-#: 2.4 vs 2.2 ms), while from 24 outputs on it does (C = 4's fused GRU gates, 140 -> 24: 17.9 vs 24.7 ms).
+#: Convs with fewer output channels stay on the default path: NNPACK gains nothing there, while from 24 outputs on
+#: it does, C = 4's fused GRU gates (140 -> 24) included (BENCHMARKS.md, "Kernel measurements").
 MIN_OUT_CHANNELS = 24
 
 
-#: Weight gradients of convs with at least this many input and output channels are Winograd products (measured at
-#: 80x320 against oneDNN: 128 -> 127 58 vs 140 ms, 64 -> 64 22 vs 35 ms, 140 -> 24 28 vs 32 ms, 24 -> 140 25 vs 32 ms,
-#: 32 -> 32 even; but 8 -> 128 18 vs 10 ms and 16 -> 16 4.4 vs 2.7 ms, where the transforms of the wide side
-#: outweigh the small product).
+#: Weight gradients of convs with at least this many input and output channels are Winograd products: from here on
+#: they match or beat oneDNN's, while below it the transforms of the wide side outweigh the small product
+#: (BENCHMARKS.md, "Kernel measurements").
 WINOGRAD_WGRAD_MIN_CHANNELS = 24
 
 
@@ -135,8 +135,8 @@ def _transform_tiles(m: Tensor, tiles: Tensor) -> Tensor:
 
 
 #: Rows of 6x6 output tiles per chunk of :func:`winograd_weight_grad` (paper size: 14 rows, 4 chunks): the tiles'
-#: transforms then stay a few MB (in-process A/B of a paper-size training step: 6.32 -> 6.26 s, and ~90 MB less
-#: transient memory at 128 -> 127).
+#: transforms then stay a few MB instead of whole-map temporaries, and the step gets a little faster
+#: (BENCHMARKS.md, "Kernel measurements").
 WINOGRAD_WGRAD_TILE_ROWS = 4
 
 
@@ -204,8 +204,8 @@ def _tile_products_torch(x: Tensor, grad: Tensor, padding: tuple[int, int], a: T
     ty, tx = -(-ho // 6), -(-wo // 6)
     # The tiles are read from two slabs holding one chunk's rows each: the output gradient's, zero past its edges,
     # and the input's with the conv's padding. Padded copies of the whole maps (14 MB each at 128 channels and
-    # 80x320) were fresh memory on every call: zero-filling them took ~0.4 s of a paper-size training step, most
-    # of it page faults.
+    # 80x320) would be fresh memory on every call, and zero-filling them, mostly page faults, is a visible part of
+    # a training step (BENCHMARKS.md, "Kernel measurements").
     rows_max = min(WINOGRAD_WGRAD_TILE_ROWS, ty)
     gs = grad.new_zeros(b, o, 6 * rows_max, 6 * tx)
     xs = x.new_zeros(b, i, 6 * rows_max + 2, 6 * tx + 2)
@@ -260,8 +260,9 @@ class _WinogradConv(torch.autograd.Function):
         grad = grad.contiguous()
         grad_x = grad_w = grad_b = None
         want_x = bool(ctx.needs_input_grad[0])
-        # The input gradient is a conv with Cin outputs: Winograd only where it has enough of them (8 -> 128:
-        # NNPACK's 128 -> 8 takes 12 ms, oneDNN's input and weight gradients together 21 instead of 12 + 12).
+        # The input gradient is a conv with Cin outputs: Winograd only where it has enough of them. For few inputs
+        # (8 -> 128) oneDNN computes the input and weight gradients together in less time than the two apart
+        # (BENCHMARKS.md, "Kernel measurements").
         if want_x and weight.shape[1] >= MIN_OUT_CHANNELS:
             try:
                 # d(conv)/dx: a full correlation with the flipped kernel, channels swapped.
@@ -293,7 +294,8 @@ class _WinogradConv(torch.autograd.Function):
 
 
 #: Values of the im2col matrix per chunk of output rows in :func:`_single_input_weight_grad` (4 MB: it stays in the
-#: caches; the whole matrix at 4 x 768x800, 5x5, was 61 MB of fresh memory and 3x slower).
+#: caches; the whole matrix at 4 x 768x800, 5x5, is 61 MB of fresh memory on every call and runs slower:
+#: BENCHMARKS.md, "Kernel measurements").
 IM2COL_CHUNK_ELEMENTS = 1 << 20
 
 
@@ -321,7 +323,8 @@ def _single_input_weight_grad(x: Tensor, grad: Tensor, kernel: tuple[int, int], 
 class _SingleInputConv(torch.autograd.Function):
     """A conv with ONE input channel (the motion encoder's 7x7 1 -> 64, the extractor's 5x5 stride-2 1 -> C): oneDNN's
     forward, but the weight gradient as the product of the output gradient with the input's im2col ([k*k, pixels],
-    small for one channel): 24 -> 8 ms at 80x320 (7x7), ~126 -> ~25 ms at 4 x 768x800 (5x5, stride 2)."""
+    small for one channel), several times faster than oneDNN's weight gradient for both (BENCHMARKS.md, "Kernel
+    measurements")."""
 
     @staticmethod
     def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, int],  # noqa: ANN001
@@ -351,8 +354,8 @@ class _SingleInputConv(torch.autograd.Function):
 
 class _PointwiseConv(torch.autograd.Function):
     """A 1x1 conv: oneDNN's forward, the backward as two matrix products over the pixels (dx = W^T dy, dW = dy x^T),
-    2-5x faster than oneDNN's backward at 80x320 (128 -> 36: 29 vs 8 ms, 128 -> 9: 27 vs 6 ms, 36 -> 64: 3.5 vs
-    1.6 ms; BENCHMARKS.md)."""
+    several times faster than oneDNN's backward for the update block's 1x1 convs (BENCHMARKS.md, "Kernel
+    measurements")."""
 
     @staticmethod
     def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:  # noqa: ANN001
@@ -381,7 +384,8 @@ class _PointwiseConv(torch.autograd.Function):
 
 def single_output_conv2d(x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, int]) -> Tensor:
     """A conv with ONE output channel (the residual depth head, 128 -> 1, 3x3) as a 1x1 conv to kh*kw maps and
-    their shifted sum (4x faster than oneDNN's direct kernel for it, see BENCHMARKS.md). Differentiable."""
+    their shifted sum (several times faster than oneDNN's direct kernel for it: BENCHMARKS.md, "Kernel
+    measurements"). Differentiable."""
     b, _, h, w = x.shape
     kh, kw = weight.shape[-2:]
     ph, pw = padding

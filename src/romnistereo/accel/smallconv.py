@@ -2,8 +2,9 @@
 
 Why. At C = 4 the 17 3x3 layers of the extractor (4 -> 4 channels, dilation 1-4, "same" padding) run on 4
 cameras at half resolution (4 x 384x400 at the paper size), and oneDNN's channels-last kernels, which vectorise
-over channels, take ~10 ms forward and ~22 ms backward per layer there: far from the arithmetic (0.18 GFLOP) or
-the traffic (10 MB in, 10 MB out). The kernels hold two pixels' 4 channels in one AVX2 register (see the C file).
+over channels, run far slower there than the arithmetic (0.18 GFLOP a layer) or the traffic (10 MB in, 10 MB out)
+would allow (BENCHMARKS.md, "Kernel measurements"). The kernels hold two pixels' 4 channels in one AVX2 register
+(see the C file).
 
 What. :func:`conv3x3` is ``F.conv2d(x, weight, bias, 1, dilation, dilation)`` for those layers, with its gradients
 (the operators ``romni::smallconv3x3`` and ``romni::smallconv3x3_weight_grad`` of

@@ -12,8 +12,8 @@ from romnistereo.accel import fastconv
 from romnistereo.model.recompute import CheapRecompute, cheap
 from romnistereo.model.update import ConvGRU, PanoConv2d
 
-#: Largest hidden state (2C) for which the GRU runs its three gates as one conv: the zero block that costs more
-#: than it saves from 2C = 128 on (BENCHMARKS.md, "Tuning constants").
+#: Largest hidden state (2C) for which the GRU runs its three gates as one conv: from 2C = 128 on the zero block
+#: costs more than the saved pass (BENCHMARKS.md, "Tuning constants of the accelerations").
 FUSED_GATES_MAX_HIDDEN = 64
 
 

@@ -43,8 +43,8 @@ def split_columns(table: Tensor, sizes: list[int]) -> list[Tensor]:
     """The leading column groups of ``table`` [..., K] of widths ``sizes`` (any remaining columns are dropped).
 
     One ``split`` instead of several slices: the backward pass then concatenates the parts' gradients once,
-    where each slice's backward would fill a zero tensor of the whole table and the sum add them (at paper size
-    ~0.5 s of a training step at C = 4).
+    where each slice's backward would fill a zero tensor of the whole table and the sum add them (a visible part of
+    a paper-size training step: BENCHMARKS.md, "Kernel measurements").
     """
     rest = table.shape[-1] - sum(sizes)
     if rest < 0:
@@ -63,7 +63,8 @@ def _store(out: Tensor | None, op: Callable[..., Tensor], *args: Tensor) -> Tens
 
 
 #: Sphere points per chunk of the fused training pass (:class:`_OppositeVolumes`): large enough that per-chunk op
-#: overheads vanish, small enough that its temporaries stay small (BENCHMARKS.md, "Tuning constants").
+#: overheads vanish, small enough that its temporaries stay small (BENCHMARKS.md, "Tuning constants of the
+#: accelerations").
 TRAIN_CHUNK_POINTS = 1 << 17
 
 
@@ -157,7 +158,8 @@ class _OppositeVolumes(torch.autograd.Function):
                     d, h, wt = diff[s:e], hidden[s:e], weight[s:e]
                     # d out / d weight = diff; d weight / d logit = w (1 - w); the ReLU passes where hidden > 0.
                     g_logit = torch.mv(grad * d, ones).mul_(wt * (1 - wt))
-                    # ReLU's own backward kernel (a masked_fill_ of hidden <= 0 runs ~20x slower).
+                    # ReLU's own backward kernel (a masked_fill_ of hidden <= 0 runs many times slower:
+                    # BENCHMARKS.md, "Kernel measurements").
                     gh = torch.ops.aten.threshold_backward.grad_input(g_logit[:, None] * w2, h, 0,
                                                                       grad_input=g_hid[s:e])
                     torch.mul(grad, wt[:, None], out=g_vol[s:e])
@@ -349,9 +351,10 @@ FUSED_FORMS: dict[type[VolumeGenerator], type[FusedForm]] = {
 }
 
 #: Values (points x channels) per chunk of the fused inference pass: large enough that per-op overheads vanish,
-#: small enough that the chunk temporaries stay a few MB (BENCHMARKS.md, "Tuning constants").
+#: small enough that the chunk temporaries stay a few MB (BENCHMARKS.md, "Tuning constants of the accelerations").
 VOLUME_CHUNK_ELEMENTS = 1 << 19
-#: ... but at least this many rays per chunk: each chunk costs ~25 small ops per camera.
+#: ... but at least this many rays per chunk: each chunk costs ~25 small ops per camera (BENCHMARKS.md, "Tuning
+#: constants of the accelerations").
 VOLUME_CHUNK_MIN_RAYS = 512
 #: Sweep tables kept per module (one per calibration / grid tensor).
 MAX_SWEEP_TABLES = 4
@@ -365,7 +368,7 @@ def _tensor_version(t: Tensor) -> int | None:
 
 def _pad_width(table: Tensor) -> Tensor:
     """Zero columns up to a width the gather kernel (fbgemm) runs fast: 8 or 16 for narrower tables (BENCHMARKS.md,
-    "Tuning constants"). An 8-wide table (C = 4 with the adaptive generators) stays 8 wide."""
+    "Tuning constants of the accelerations"). An 8-wide table (C = 4 with the adaptive generators) stays 8 wide."""
     width = table.shape[-1]
     target = 8 if width <= 8 else 16 if width <= 16 else width
     if target == width:

@@ -28,7 +28,8 @@ static long clamp_tap(long t, long size) {
 
 /* Pixels per block: a block's samples are gathered pixel by pixel into a [channels][BLOCK] buffer (9 KB at 36
  * channels, in L1) and stored as runs of BLOCK values per channel. Storing each pixel's 36 samples straight into
- * the 36 planes, h * w floats apart, put every store in the same L1 set (a multiple of 4 KB apart): 2x slower. */
+ * the 36 planes, h * w floats apart, puts every store in the same L1 set (a multiple of 4 KB apart) and is much
+ * slower (BENCHMARKS.md, "Kernel measurements"). */
 #define BLOCK 64
 #define MAX_CHANNELS 256
 

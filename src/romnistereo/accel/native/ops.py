@@ -19,12 +19,12 @@ Every operator checks the device, dtype, shape and layout of its tensors (and th
 before a pointer reaches C, raising a ``ValueError`` that names the operator and the argument; its fake (meta)
 implementation checks the same and gives the output shapes, so the operators trace under ``torch.compile`` and
 show up by name in the profiler. They are defined with ``torch.library.Library.define`` and a Python kernel
-rather than ``torch.library.custom_op``, whose Python dispatch layers cost 35-65 us per call here (2-core
-machine) against 3-10 us: the lookup and the tile transforms run dozens of times per training step. In-place
-arguments get their autograd version bumped, as ``custom_op`` would. ``romni::smallconv3x3`` has its derivative
-registered with ``torch.library.register_autograd``; the others refuse tensors that require grad while grad mode
-is on (autograd would pass zeros back through them): they are parts of backward passes, or, for the lookup, its
-gradient is ``romni::corr_lookup_backward``, which callers accumulate over many lookups into one buffer.
+rather than ``torch.library.custom_op``, whose Python dispatch layers cost several times more per call
+(BENCHMARKS.md, "Kernel measurements"): the lookup and the tile transforms run dozens of times per training step.
+In-place arguments get their autograd version bumped, as ``custom_op`` would. ``romni::smallconv3x3`` has its
+derivative registered with ``torch.library.register_autograd``; the others refuse tensors that require grad while
+grad mode is on (autograd would pass zeros back through them): they are parts of backward passes, or, for the
+lookup, its gradient is ``romni::corr_lookup_backward``, which callers accumulate over many lookups into one buffer.
 
 Importing this module only registers the operators: the C libraries are built and loaded on an operator's first
 call or an availability check (``*_available()``), which says False, with one ``RuntimeWarning`` per kernel
@@ -174,8 +174,8 @@ def _corr_lookup(flat: Tensor, pos: Tensor, first: Tensor, size: Tensor, radius:
     op = "romni::corr_lookup"
     b, h, w, p, levels = _check_corr(op, "flat", flat, pos, first, size, radius)
     _check_tables(op, first, size, p)
-    # No autograd formula (a Python autograd kernel would add ~20 us to every call): callers add the gradients
-    # of many lookups into one buffer with corr_lookup_backward.
+    # No autograd formula (a Python autograd kernel would add to every call's cost: BENCHMARKS.md, "Kernel
+    # measurements"): callers add the gradients of many lookups into one buffer with corr_lookup_backward.
     _no_grad(op, flat, pos)
     kernels = _need(corr_kernels(), "corr", op)
     out = flat.new_empty(b, levels * (2 * radius + 1), h, w)

@@ -1,7 +1,7 @@
 /* 3x3 convolutions of 4 channels to 4 channels, channels-last, "same" padding (= the dilation), stride 1: the
- * extractor's 17 layers at C = 4 (romnistereo.accel.smallconv). oneDNN runs them at ~2 GB/s (4 x 384x400 px:
- * 9.6 ms forward, 22 ms backward on the 2-core test machine), far from the memory or FMA bound, because its
- * kernels vectorise over channels and 4 channels fill half a vector.
+ * extractor's 17 layers at C = 4 (romnistereo.accel.smallconv). oneDNN runs them far from the memory or FMA bound
+ * (BENCHMARKS.md, "Kernel measurements"), because its kernels vectorise over channels and 4 channels fill half a
+ * vector.
  *
  * Here a 256-bit register holds two adjacent pixels' 4 channels. A product's input channel i is an in-lane
  * broadcast (vpermilps) of the loaded pixel pair, multiplied by the tap's weight row (4 outputs, in both lanes):

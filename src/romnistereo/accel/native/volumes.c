@@ -4,7 +4,7 @@
  * A blend at point p: out = w * (S_1 - S_2) + S_2, w = sigmoid(w2 . h + b2), h = relu(P_1 + P_2 + b1), with the
  * forward pass's diff = S_1 - S_2, hidden = h [points, C] and weight = w [points] saved. The gradient of out is
  * G = g_ref (the reference blend only, where given) + g_corr / sqrt(C) * other (the other blend's output). In torch
- * ops that was a dozen passes over [points, C] volumes (39 MB each at paper size, C = 4) per blend; here it is one.
+ * ops this is a dozen passes over [points, C] volumes (39 MB each at paper size, C = 4) per blend; here it is one.
  *
  * second = 0: g_vol = G w (the first camera's gradient), g_hid = the hidden layer's gradient (relu-masked
  * g_logit * w2, g_logit = (G . diff) w (1 - w)), and sums[0 .. C-1] += g_hid, sums[C .. 2C-1] += h g_logit,
