@@ -1,4 +1,4 @@
-"""The kernel measurements behind the model's fast paths (BENCHMARKS.md, "what was tried").
+"""The kernel measurements behind the model's fast paths (BENCHMARKS.md, "Kernel measurements").
 
     python benchmarks/kernels.py [--threads 1]
 
