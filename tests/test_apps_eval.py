@@ -117,6 +117,26 @@ def test_eval_folder_matches_direct_metrics(env: Path, monkeypatch: pytest.Monke
     assert (env / "runs" / "eval").is_dir()
 
 
+def test_eval_backends_agree_and_a_wrong_one_names_the_key(env: Path, monkeypatch: pytest.MonkeyPatch,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """model.backend=reference (the plain network) and =auto (accelerated) give the same metrics; a wrong value is
+    refused with one line naming the key."""
+    root = make_dataset(env / "tiny_set", frames=(1, 2), gt_frames=(1, 2))
+    ckpt = make_lightning_ckpt(env / "model.ckpt")
+    results = {}
+    for backend in ("reference", "auto"):
+        out = env / f"out_{backend}"
+        romni_eval(monkeypatch, f"ckpt_path={ckpt}", f"input_dir={root}", f"output_dir={out}", f"model.backend={backend}")
+        results[backend] = json.loads((out / "metrics.json").read_text())["tiny_set"]
+    for k in METRIC_KEYS:
+        assert results["auto"][k] == pytest.approx(results["reference"][k], abs=1e-3), k
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        romni_eval(monkeypatch, f"ckpt_path={ckpt}", f"input_dir={root}", f"output_dir={env / 'x'}", "model.backend=gpu")
+    assert exc.value.code != 0
+    assert "model.backend must be one of auto, reference" in capsys.readouterr().err
+
+
 def test_eval_refuses_to_overwrite(env: Path, monkeypatch: pytest.MonkeyPatch,
                                    capsys: pytest.CaptureFixture[str]) -> None:
     root = make_dataset(env / "tiny", frames=(1,), gt_frames=(1,))

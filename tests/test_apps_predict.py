@@ -162,6 +162,19 @@ def test_predict_sizes_follow_the_checkpoint(env: Path, monkeypatch: pytest.Monk
     assert not (out / "00001_invdepth.tiff").exists()
 
 
+def test_predict_reference_backend_writes_the_same_prediction(env: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from romnistereo.formats import read_invdepth
+
+    root = make_folder(env / "tiny", frames=(1,))
+    ckpt = lightning_ckpt(env / "model.ckpt")
+    for backend in ("auto", "reference"):
+        predict(monkeypatch, f"ckpt_path={ckpt}", f"input_dir={root}", f"output_dir={env / backend}",
+                f"model.backend={backend}")
+    auto, reference = (read_invdepth(env / b / "00001_invdepth.tiff") for b in ("auto", "reference"))
+    assert auto.shape == reference.shape == TRAINED_EQUI
+    assert abs(auto - reference).max() <= 1e-3 * abs(reference).max()
+
+
 def test_predict_missing_frames_named_before_anything(env: Path, monkeypatch: pytest.MonkeyPatch,
                                                       capsys: pytest.CaptureFixture[str]) -> None:
     root = make_folder(env / "tiny", frames=(1, 2))
