@@ -11,6 +11,8 @@ import pytest
 import torch
 from torch import Tensor, nn
 
+from test_accel_volumes import grids_with_edge_cases
+
 from romnistereo.accel import BACKENDS, accelerate, applied_accelerations, registered
 from romnistereo.model import (
     AdaptiveContext,
@@ -24,17 +26,6 @@ from romnistereo.model import (
     RomniStereo,
     UnaryExtractor,
 )
-
-
-def edge_case_grids(seed: int, h: int, w: int, n: int) -> Tensor:
-    """Random sweep grids [4, h, w, n, 2] with points outside the FoV (-2), just outside the image (all corners
-    out, not -2) and on the image border."""
-    g = torch.Generator().manual_seed(seed)
-    grids = torch.rand(4, h, w, n, 2, generator=g) * 2.4 - 1.3
-    grids[torch.rand(4, h, w, n, generator=g) < 0.2] = -2.0
-    grids[0, 0, 0, 0] = torch.tensor([1.0, 1.0])
-    grids[0, 0, 0, 1] = torch.tensor([-1.0, -1.0])
-    return grids.clamp(-2, 1)
 
 
 @dataclass
@@ -73,7 +64,7 @@ class VolumeStage(nn.Module):
 
 
 def _cost_volume_case(generator: Callable[[], nn.Module], train: bool) -> Case:
-    grids = edge_case_grids(1, 16, 64, 16)  # the main job's update grid: 16 x 64, n = 16
+    grids = grids_with_edge_cases(1, 16, 64, 16)  # the main job's update grid: 16 x 64, n = 16
 
     def build() -> nn.Module:
         torch.manual_seed(0)
@@ -190,7 +181,7 @@ def test_acceleration_equals_the_reference(name: str) -> None:
 
 
 def _grids(seed: int = 0) -> Tensor:
-    return edge_case_grids(seed, 16, 64, 16)
+    return grids_with_edge_cases(seed, 16, 64, 16)
 
 
 @pytest.mark.parametrize("recompute", ["none", "light", "all"])
