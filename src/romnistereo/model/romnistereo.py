@@ -39,6 +39,10 @@ Recompute = Literal["none", "light", "cheap", "all"]
 #: Training-memory levels of ``RomniStereo(recompute=...)``, keeping the most first.
 RECOMPUTE_LEVELS = ("none", "light", "cheap", "all")
 
+#: Every BatchNorm kind (the lazy ones subclass these).
+BATCH_NORMS = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d, nn.SyncBatchNorm)
+
+
 def _autocast(enabled: bool, device: torch.device) -> contextlib.AbstractContextManager:
     """CUDA fp16 autocast where the official code uses it; a no-op elsewhere.
 
@@ -182,7 +186,7 @@ class RomniStereo(nn.Module):
         """Put every BatchNorm (any kind, SyncBatchNorm included) in eval mode: running statistics frozen. A later
         ``train()`` undoes it."""
         for m in self.modules():
-            if isinstance(m, nn.modules.batchnorm._BatchNorm):
+            if isinstance(m, BATCH_NORMS):
                 m.eval()
 
     def forward(
@@ -298,7 +302,7 @@ class RomniStereo(nn.Module):
             calls[0] += 1
             # (statistic, its value before the recomputation) for every BatchNorm buffer; none on the first call.
             saved = [(t, t.clone()) for m in self.encoder.modules() if calls[0] > 1
-                     and isinstance(m, torch.nn.modules.batchnorm._BatchNorm)
+                     and isinstance(m, BATCH_NORMS)
                      for t in (m.running_mean, m.running_var, m.num_batches_tracked) if t is not None]
             try:
                 with amp():
