@@ -1,0 +1,23 @@
+# SLURM through Hydra's submitit launcher (pip install -e '.[slurm]'); select with `-m hydra/launcher=slurm`.
+# One SLURM task per DDP process: Lightning's SLURM environment refuses trainer.devices that do not match the
+# job's tasks per node. Every key is overridable, e.g. hydra.launcher.partition=gpu hydra.launcher.timeout_min=240.
+defaults:
+  - submitit_slurm
+
+# Set trainer.devices to the node's GPU count: -1 or "auto" cannot size a SLURM allocation (sbatch refuses it).
+tasks_per_node: ${trainer.devices}
+nodes: ${oc.select:trainer.num_nodes,1}
+# One GPU per task; a CPU-only job sets hydra.launcher.gpus_per_node=null.
+gpus_per_node: ${.tasks_per_node}
+# Loader workers follow this (SLURM_CPUS_PER_TASK).
+cpus_per_task: 8
+mem_gb: 64             # per node
+timeout_min: 1440      # the job's time limit
+# Lightning's SLURM environment saves a checkpoint and requeues the job on SIGUSR1, which SLURM sends this many
+# seconds before the time limit (submitit's own signal, USR2, is replaced: Lightning does not listen to it).
+signal_delay_s: 300
+additional_parameters:
+  signal: USR1@${hydra.launcher.signal_delay_s}
+  requeue: true        # let `scontrol requeue` (Lightning's auto-requeue) put the job back in the queue
+# Lightning requeues the job itself; submitit's own resubmission would start a second copy.
+max_num_timeout: 0
