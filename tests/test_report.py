@@ -38,11 +38,20 @@ MODEL = {
 }
 
 
+#: The ``recipe`` key of a run that follows the paper's recipe (only such runs get an ``ours - paper`` difference).
+PAPER_RECIPE: dict[str, Any] = {"paper": True, "deviations": []}
+
+
 def run_config(run_dir: Path, variant: str, channels: int, stage: str, group: str, seed: int = 0,
-               lr: float = 5e-4, commit: str = "a" * 40) -> dict[str, Any]:
-    """A saved config as romni-train writes it (the keys the report reads, plus a few that must not matter)."""
+               lr: float = 5e-4, commit: str = "a" * 40, recipe: dict[str, Any] | None = PAPER_RECIPE
+               ) -> dict[str, Any]:
+    """A saved config as romni-train writes it (the keys the report reads, plus a few that must not matter).
+
+    ``recipe=None`` leaves the key out, as in runs saved before runs recorded their recipe.
+    """
     generator, context = MODEL[variant]
-    return {
+    extra = {} if recipe is None else {"recipe": recipe}
+    return {**extra,
         "task_name": f"{group}_{stage}_C{channels}", "seed": seed, "stage": stage, "group": group, "variant": variant,
         "run_name": f"{group}-{variant}-C{channels}", "tags": [group, variant, f"C={channels}", stage],
         "init_from": f"latest:{group}_pretrain_C{channels}" if stage == "finetune" else None,
@@ -68,13 +77,14 @@ def metrics_for(base: float) -> dict[str, dict[str, float]]:
 def make_run(root: Path, name: str, variant: str = "full", channels: int = 4, stage: str = "pretrain",
              group: str = "ablation", metrics: dict[str, dict[str, float]] | None = None, seed: int = 0,
              lr: float = 5e-4, commit: str = "a" * 40, timing: float | None = 0.5,
-             vis: bool = False, epochs_done: int = 2) -> Path:
+             vis: bool = False, epochs_done: int = 2, recipe: dict[str, Any] | None = PAPER_RECIPE,
+             baseline: dict[str, dict[str, float]] | None = None) -> Path:
     """A run folder: config.yaml, csv/metrics.csv, checkpoints/, and metrics.json + timing.json when finished."""
     run = root / name
     (run / "csv").mkdir(parents=True)
     (run / "checkpoints").mkdir()
     (run / "config.yaml").write_text(yaml.safe_dump(run_config(run, variant, channels, stage, group, seed, lr,
-                                                               commit)))
+                                                               commit, recipe)))
     with (run / "csv" / "metrics.csv").open("w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["epoch", "step", "train/loss", "val/MAE", "val/omnithings/MAE"])
@@ -86,6 +96,8 @@ def make_run(root: Path, name: str, variant: str = "full", channels: int = 4, st
         (run / "checkpoints" / f"epoch{epoch:03d}.ckpt").write_bytes(b"x")
     if metrics is not None:
         (run / "metrics.json").write_text(json.dumps(metrics))
+        if baseline is not None:
+            (run / "baseline_metrics.json").write_text(json.dumps(baseline))
         if timing is not None:
             (run / "timing.json").write_text(json.dumps({"seconds_per_frame_median": timing, "frames_timed": 9,
                                                          "device": "Test CPU, 2 threads", "iters": 12}))
@@ -279,7 +291,7 @@ def test_report_files_and_overwrite_refusal(tmp_path: Path, capsys: pytest.Captu
     out = tmp_path / "report"
     assert main([str(tmp_path / "runs"), "--out", str(out)]) == 0
     assert {p.name for p in out.iterdir()} == {"report.md", "ablation.md", "main_table.md", "ablation.tex",
-                                                "main_table.tex", "index.html", "runs.json"}
+                                                "main_table.tex", "index.html", "report.json", "runs.json"}
     printed = capsys.readouterr().out
     assert "12 runs (1 failed, 10 finished, 1 unfinished)" in printed
     page = (out / "index.html").read_text()

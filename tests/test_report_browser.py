@@ -105,3 +105,20 @@ def test_screenshot_is_not_blank(dashboard: Path, tmp_path: Path) -> None:
     # The embedded figures' orange (BGR 0,128,255) shows on screen, so the images were painted, not just decoded.
     orange = np.all(np.abs(image.astype(int) - (0, 128, 255)) < 40, axis=2).sum()
     assert orange > 50, orange
+
+
+def test_statistics_and_overlaid_curves_render(tmp_path: Path) -> None:
+    from test_report_stats import make_seeds
+
+    build_report([make_seeds(tmp_path / "runs")], tmp_path / "report")
+    proc = chromium(tmp_path / "report" / "index.html", tmp_path / "profile", "--dump-dom")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    dom = _Cells()
+    dom.feed(proc.stdout)
+    # Every SVG chart (3 overlays + per-run curves) was laid out with a size and has lines in it.
+    drawn, total = (int(x) for x in dom.body["data-charts-drawn"].split("/"))
+    assert total >= 3 and drawn == total, dom.body
+    stats = dom.cell("stats", "no_grid_embedding", "stats", "omnithings/>1")
+    assert stats.startswith("4.00 ± 2.00 (n=3)") and stats.endswith("against the paper"), stats
+    assert dom.cell("stats", "tau", "tau", "omnithings/>1") == "τ = +0.40 (5 rows)"
+    assert dom.cell("ablation", "interleaving", "deviations", "deviations") == "synthetic data; 2 epochs instead of 30"

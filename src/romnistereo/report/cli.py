@@ -2,20 +2,25 @@
 
 Writes into DIR: ``report.md`` (tables, warnings, every run with its status), ``ablation.md`` / ``main_table.md``,
 ``ablation.tex`` / ``main_table.tex`` (LaTeX tabulars), ``index.html`` (a self-contained dashboard: open it
-offline) and ``runs.json`` (what was read from every run folder).
+offline), ``report.json`` (the numbers the page shows: the ablation's statistics, the constant predictor, the
+paper's numbers, every run) and ``runs.json`` (what was read from every run folder).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+import webbrowser
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from romnistereo.report.collect import RunRecord, collect
 from romnistereo.report.html import render_html
+from romnistereo.report.stats import AblationStats, ablation_stats, stats_document
 from romnistereo.report.tables import (
     Table,
     build_tables,
@@ -29,7 +34,8 @@ from romnistereo.report.tables import (
 
 DEFAULT_TITLE = "RomniStereo: our runs beside the paper"
 #: Every file the report writes (and, with --overwrite, replaces).
-OUTPUTS = ("report.md", "ablation.md", "main_table.md", "ablation.tex", "main_table.tex", "index.html", "runs.json")
+OUTPUTS = ("report.md", "ablation.md", "main_table.md", "ablation.tex", "main_table.tex", "index.html", "report.json",
+           "runs.json")
 
 
 class ReportError(RuntimeError):
@@ -44,14 +50,38 @@ class Report:
     runs: list[RunRecord]
     tables: list[Table]
     files: list[Path]
+    stats: AblationStats
+
+    @property
+    def html(self) -> Path:
+        return self.out / "index.html"
+
+
+def _json_safe(value: Any) -> Any:
+    """``value`` with NaN / inf (a failed run's metrics) as null: strict JSON readers reject them."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def _lineage(run: RunRecord) -> Any:
+    """The run's lineage without the parent's whole config (it sits in the parent's own folder)."""
+    lineage = run.config.get("lineage")
+    return {k: v for k, v in lineage.items() if k != "parent_config"} if isinstance(lineage, dict) else lineage
 
 
 def _run_summary(run: RunRecord) -> dict[str, object]:
     return {"path": str(run.path), "status": run.status, "reason": run.reason, "table": table_of(run),
             "task_name": run.task_name,
             "variant": run.variant, "C": run.base_channel, "stage": run.stage, "seed": run.seed, "group": run.group,
-            "code": run.code, "metrics_source": run.metrics_source, "metrics": run.metrics, "timing": run.timing,
-            "images": {k: str(v) for k, v in run.images.items()},
+            "code": run.code, "recipe": {"paper": run.paper_recipe, "deviations": run.deviations},
+            "lineage": _lineage(run), "metrics_source": run.metrics_source, "metrics": run.metrics,
+            "timing": run.timing,
+            "baseline": run.baseline, "images": {k: str(v) for k, v in run.images.items()},
             "wandb": None if run.wandb is None else {"path": str(run.wandb.path), "group": run.wandb.group,
                                                      "job_type": run.wandb.job_type, "tags": run.wandb.tags,
                                                      "exit_code": run.wandb.exit_code}}
@@ -80,13 +110,16 @@ def build_report(paths: Sequence[str | Path], out: str | Path, overwrite: bool =
     paper = paper_index(load_paper_results())
     tables = build_tables(runs, paper)
     by_name = {t.name: t for t in tables}
+    stats = ablation_stats(by_name["ablation"], paper)
+    document = {**stats_document(stats, by_name["ablation"]), "runs": [_run_summary(r) for r in runs]}
     texts = {
         "report.md": report_markdown(runs, tables, title),
         "ablation.md": table_markdown(by_name["ablation"]),
         "main_table.md": table_markdown(by_name["main"]),
         "ablation.tex": table_latex(by_name["ablation"]),
         "main_table.tex": table_latex(by_name["main"]),
-        "index.html": render_html(runs, tables, paper, title, [str(p) for p in paths]),
+        "index.html": render_html(runs, tables, paper, title, [str(p) for p in paths], stats),
+        "report.json": json.dumps(_json_safe(document), indent=2, default=str, allow_nan=False) + "\n",
         "runs.json": json.dumps([_run_summary(r) for r in runs], indent=2, default=str) + "\n",
     }
     out.mkdir(parents=True, exist_ok=True)
@@ -95,7 +128,7 @@ def build_report(paths: Sequence[str | Path], out: str | Path, overwrite: bool =
         path = out / name
         path.write_text(text, encoding="utf-8")
         files.append(path)
-    return Report(out, runs, tables, files)
+    return Report(out, runs, tables, files, stats)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -108,6 +141,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--out", required=True, type=Path, help="folder to write the report into")
     parser.add_argument("--overwrite", action="store_true", help="replace the report files in a non-empty --out")
     parser.add_argument("--title", default=DEFAULT_TITLE, help="title of the report")
+    parser.add_argument("--open", action="store_true", help="open index.html in a web browser where one exists")
     args = parser.parse_args(argv)
     try:
         report = build_report(args.paths, args.out, overwrite=args.overwrite, title=args.title)
@@ -124,8 +158,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     for table in report.tables:
         for warning in table.warnings:
             print(f"  warning: {warning}")
-    print(f"report: {report.out / 'index.html'} (and report.md, *.tex)")
+    print(f"report: {report.html} (and report.json, report.md, *.tex)")
+    if args.open and not _open_in_browser(report.html):
+        print("  --open: no web browser found here; open the file above by hand", file=sys.stderr)
     return 0
+
+
+def _open_in_browser(page: Path) -> bool:
+    """Open ``page`` in the default browser; False where none is available (a headless machine)."""
+    try:
+        return bool(webbrowser.open(page.resolve().as_uri()))
+    except webbrowser.Error:
+        return False
 
 
 if __name__ == "__main__":

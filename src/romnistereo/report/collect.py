@@ -26,6 +26,7 @@ import yaml
 METRICS = (">1", ">3", ">5", "MAE", "RMS")
 RUN_CONFIG = "config.yaml"
 METRICS_FILE = "metrics.json"
+BASELINE_FILE = "baseline_metrics.json"
 TIMING_FILE = "timing.json"
 
 #: Status of a run: only ``finished`` runs enter the tables.
@@ -62,6 +63,8 @@ class RunRecord:
     reason: str = ""
     metrics: dict[str, dict[str, float]] = field(default_factory=dict)
     metrics_source: str | None = None
+    #: The constant predictor's test metrics (``baseline_metrics.json``), same layout as ``metrics``.
+    baseline: dict[str, dict[str, float]] = field(default_factory=dict)
     timing: dict[str, Any] = field(default_factory=dict)
     #: CSV columns (``train/loss``, ``val/MAE``, ``val/<dataset>/MAE``, ...) -> [(step, value)] in logging order.
     curves: dict[str, list[tuple[float, float]]] = field(default_factory=dict)
@@ -102,6 +105,25 @@ class RunRecord:
     def variant(self) -> str:
         """The ``variant`` key of the config, else the variant the model settings amount to."""
         return str(self.config.get("variant") or infer_variant(self.config))
+
+    @property
+    def recipe(self) -> dict[str, Any]:
+        """The config's ``recipe`` (``{paper: bool, deviations: [...]}``), or ``{}`` when the run recorded none."""
+        recipe = self.config.get("recipe")
+        return dict(recipe) if isinstance(recipe, Mapping) else {}
+
+    @property
+    def paper_recipe(self) -> bool:
+        """Whether the run says it followed the paper's recipe; a run that does not say is taken as not."""
+        return self.recipe.get("paper") is True
+
+    @property
+    def deviations(self) -> list[str]:
+        """How the run departs from the paper's recipe, as it records them (or that it records nothing)."""
+        if not self.recipe:
+            return ["no recipe recorded in config.yaml"]
+        found = [str(d) for d in self.recipe.get("deviations") or []]
+        return found or ([] if self.paper_recipe else ["recipe.paper is false (no deviations listed)"])
 
     @property
     def code(self) -> str:
@@ -383,6 +405,13 @@ def read_run(run_dir: str | os.PathLike) -> RunRecord:
             record.timing = dict(json.loads((path / TIMING_FILE).read_text()))
         except (OSError, ValueError):
             pass
+
+    if (path / BASELINE_FILE).is_file():
+        try:
+            doc = json.loads((path / BASELINE_FILE).read_text())
+            record.baseline = {str(d): {str(k): float(v) for k, v in vals.items()} for d, vals in dict(doc).items()}
+        except (OSError, ValueError, TypeError, AttributeError):
+            pass  # the reference is optional; the run's own metrics still count
 
     metrics: dict[str, dict[str, float]] = {}
     if (path / METRICS_FILE).is_file():

@@ -1,8 +1,10 @@
 """A self-contained HTML dashboard: one file, images as base64 data URIs, curves as inline SVG, no network.
 
-Sections: warnings, the two tables (ours / paper / difference, run time beside the paper's), inference time per
-run, a qualitative figure per table (the runs' newest validation figures, one row per dataset as in the paper),
-the list of runs with their status, and training / validation curves per run.
+Sections: warnings, the two tables (ours / paper / difference or the deviations from the paper's recipe, run time
+beside the paper's), the ablation's statistics per dataset (mean +- std (n), difference to the full model with its
+interval, verdict, Kendall's tau), the ablation's learning curves overlaid (train loss, validation MAE, learning
+rate), inference time per run, a qualitative figure per table (the runs' newest validation figures, one row per
+dataset as in the paper), the list of runs with their status and recipe, and training / validation curves per run.
 """
 
 from __future__ import annotations
@@ -14,13 +16,16 @@ from collections.abc import Mapping, Sequence
 from datetime import datetime
 from pathlib import Path
 
-from romnistereo.report.collect import RunRecord
+from romnistereo.report.collect import METRICS, RunRecord
+from romnistereo.report.stats import FULL, LEVEL, AblationStats
 from romnistereo.report.tables import (
     DATASET_TITLES,
     MAIN,
     PAPER_MACHINE,
     Row,
+    VARIANTS,
     Table,
+    deviations_text,
     fmt,
     main_method,
     ours_text,
@@ -52,13 +57,20 @@ table.qual img { width: 300px; display: block; image-rendering: auto; }
 .small { font-size: 12px; color: #555; }
 """
 
-# Sets data-images-loaded="<ok>/<total>" on <body> once every image reports a decoded size (checked by the browser
-# test); a failed image counts as not ok.
+# Sets data-images-loaded="<ok>/<total>" on <body> once every image reports a decoded size, and
+# data-charts-drawn="<ok>/<total>" for the SVG charts laid out with a size and lines (checked by the browser test);
+# a failed image counts as not ok.
 _SCRIPT = """
 window.addEventListener('load', function () {
   var imgs = Array.prototype.slice.call(document.images);
   var ok = imgs.filter(function (i) { return i.complete && i.naturalWidth > 0; }).length;
   document.body.setAttribute('data-images-loaded', ok + '/' + imgs.length);
+  var charts = Array.prototype.slice.call(document.querySelectorAll('svg.chart'));
+  var drawn = charts.filter(function (c) {
+    var box = c.getBoundingClientRect();
+    return box.width > 0 && box.height > 0 && c.querySelectorAll('polyline, circle').length > 0;
+  }).length;
+  document.body.setAttribute('data-charts-drawn', drawn + '/' + charts.length);
   document.body.setAttribute('data-rendered', 'true');
 });
 """
@@ -84,10 +96,38 @@ def _thin(points: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
     return [finite[int(i * stride)] for i in range(_MAX_POINTS)] + [finite[-1]]
 
 
+def nice_ticks(lo: float, hi: float, count: int = 5) -> list[float]:
+    """Round tick values (1, 2, 2.5, 5 x 10^k steps) covering [lo, hi] with about ``count`` ticks."""
+    if not (math.isfinite(lo) and math.isfinite(hi)) or hi <= lo:
+        return [lo]
+    raw = (hi - lo) / max(1, count - 1)
+    power = 10.0 ** math.floor(math.log10(raw))
+    step = next(m * power for m in (1.0, 2.0, 2.5, 5.0, 10.0) if m * power >= raw)
+    first = math.ceil(lo / step - 1e-9) * step
+    ticks = []
+    value = first
+    while value <= hi + 1e-9 * step:
+        ticks.append(round(value, 12))
+        value += step
+    return ticks
+
+
+def _tick_text(value: float) -> str:
+    return f"{value:.3g}" if value != 0 else "0"
+
+
 def svg_chart(series: Mapping[str, Sequence[tuple[float, float]]], title: str, xlabel: str = "step",
-              width: int = 380, height: int = 200) -> str:
-    """Line chart of ``{name: [(x, y)]}`` as inline SVG polylines, with axes, min/max ticks and a legend."""
+              width: int = 380, height: int = 200, ylabel: str = "",
+              styles: Mapping[str, tuple[str, str]] | None = None,
+              legend: Sequence[tuple[str, str]] | None = None, log_y: bool = False) -> str:
+    """Line chart of ``{name: [(x, y)]}`` as inline SVG: axes with round ticks and grid lines, axis labels, legend.
+
+    ``styles`` maps a series to (colour, SVG dash pattern); ``legend`` lists (label, colour) entries, by default one
+    per series. ``log_y`` plots log10(y) for positive values (losses spanning decades).
+    """
     lines = {name: _thin(points) for name, points in series.items()}
+    if log_y:
+        lines = {name: [(x, math.log10(y)) for x, y in pts if y > 0] for name, pts in lines.items()}
     lines = {name: pts for name, pts in lines.items() if pts}
     if not lines:
         return ""
@@ -99,7 +139,7 @@ def svg_chart(series: Mapping[str, Sequence[tuple[float, float]]], title: str, x
         x1 = x0 + 1
     if y1 == y0:
         y0, y1 = y0 - 0.5, y1 + 0.5
-    left, right, top, bottom = 52, 10, 22, 34
+    left, right, top, bottom = 58, 10, 22, 36
     pw, ph = width - left - right, height - top - bottom
 
     def px(x: float) -> float:
@@ -109,25 +149,41 @@ def svg_chart(series: Mapping[str, Sequence[tuple[float, float]]], title: str, x
         return top + (1 - (y - y0) / (y1 - y0)) * ph
 
     parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" class="chart" '
-             f'data-title="{_e(title)}">',
+             f'data-title="{_e(title)}" data-series="{len(lines)}">',
              f'<text x="{left}" y="14" font-size="12" font-weight="600">{_e(title)}</text>',
              f'<rect x="{left}" y="{top}" width="{pw}" height="{ph}" fill="#fafafa" stroke="#999"/>']
-    for value, y in ((y1, top + 4), (y0, top + ph)):
-        parts.append(f'<text x="{left - 4}" y="{y}" font-size="10" text-anchor="end">{value:.3g}</text>')
-    for value, anchor in ((x0, "start"), (x1, "end")):
-        parts.append(f'<text x="{px(value):.1f}" y="{top + ph + 12}" font-size="10" text-anchor="{anchor}">'
-                     f'{value:.0f}</text>')
-    parts.append(f'<text x="{left + pw / 2}" y="{height - 6}" font-size="10" text-anchor="middle">{_e(xlabel)}</text>')
+    for value in nice_ticks(y0, y1):
+        y = py(value)
+        label = _tick_text(10 ** value) if log_y else _tick_text(value)
+        parts.append(f'<line x1="{left}" x2="{left + pw}" y1="{y:.1f}" y2="{y:.1f}" stroke="#e4e4e4"/>'
+                     f'<line x1="{left - 3}" x2="{left}" y1="{y:.1f}" y2="{y:.1f}" stroke="#666"/>'
+                     f'<text x="{left - 5}" y="{y + 3:.1f}" font-size="10" text-anchor="end" class="ytick">'
+                     f'{label}</text>')
+    for value in nice_ticks(x0, x1):
+        x = px(value)
+        parts.append(f'<line x1="{x:.1f}" x2="{x:.1f}" y1="{top + ph}" y2="{top + ph + 3}" stroke="#666"/>'
+                     f'<text x="{x:.1f}" y="{top + ph + 13}" font-size="10" text-anchor="middle" class="xtick">'
+                     f'{_tick_text(value)}</text>')
+    parts.append(f'<text x="{left + pw / 2}" y="{height - 4}" font-size="10" text-anchor="middle">{_e(xlabel)}</text>')
+    if ylabel:
+        parts.append(f'<text x="11" y="{top + ph / 2}" font-size="10" text-anchor="middle" '
+                     f'transform="rotate(-90 11 {top + ph / 2})">{_e(ylabel + (" (log)" if log_y else ""))}</text>')
     for i, (name, pts) in enumerate(lines.items()):
-        color = _COLORS[i % len(_COLORS)]
-        coords = " ".join(f"{px(x):.1f},{py(y):.1f}" for x, y in pts)
+        color, dash = (styles or {}).get(name, (_COLORS[i % len(_COLORS)], ""))
+        dash_attr = f' stroke-dasharray="{dash}"' if dash else ""
         if len(pts) == 1:
             x, y = pts[0]
-            parts.append(f'<circle cx="{px(x):.1f}" cy="{py(y):.1f}" r="3" fill="{color}"/>')
+            parts.append(f'<circle cx="{px(x):.1f}" cy="{py(y):.1f}" r="3" fill="{color}"><title>{_e(name)}</title>'
+                         '</circle>')
         else:
-            parts.append(f'<polyline fill="none" stroke="{color}" stroke-width="1.5" points="{coords}"/>')
+            coords = " ".join(f"{px(x):.1f},{py(y):.1f}" for x, y in pts)
+            parts.append(f'<polyline fill="none" stroke="{color}" stroke-width="1.5"{dash_attr} points="{coords}">'
+                         f'<title>{_e(name)}</title></polyline>')
+    entries = list(legend) if legend is not None else [
+        (name, (styles or {}).get(name, (_COLORS[i % len(_COLORS)], ""))[0]) for i, name in enumerate(lines)]
+    for i, (label, color) in enumerate(entries):
         parts.append(f'<text x="{left + pw - 4}" y="{top + 12 + 12 * i}" font-size="10" text-anchor="end" '
-                     f'fill="{color}">{_e(name)}</text>')
+                     f'fill="{color}" class="legend">{_e(label)}</text>')
     parts.append("</svg>")
     return "".join(parts)
 
@@ -177,13 +233,20 @@ def _row_html(table: Table, row: Row, columns: Sequence[tuple[str, str]], runtim
         return (f'<td data-table="{table.name}" data-row="{_e(row.key)}" data-kind="{kind}" '
                 f'data-col="runtime">{_e(text)}</td>')
 
+    if row.runs and not row.paper_recipe:
+        # Unlike recipes give no like-with-like difference: the deviations stand in its place.
+        last = (f'<tr class="diff"><td>not the paper&rsquo;s recipe</td><td></td>'
+                f'<td colspan="{len(columns) + (1 if runtime else 0)}" data-table="{table.name}" '
+                f'data-row="{_e(row.key)}" data-kind="deviations" data-col="deviations" style="text-align:left">'
+                f'{_e(deviations_text(row))}</td></tr>')
+    else:
+        last = (f'<tr class="diff"><td>ours &minus; paper</td><td></td>{"".join(diff)}'
+                + ("<td></td>" if runtime else "") + "</tr>")
     return "\n".join([
         f'<tr class="ours"><td>{_e(row.title)} (ours)</td><td>{_e(row_status(row))}</td>{"".join(ours)}'
         + (rt("ours", ours_rt) if runtime else "") + "</tr>",
         f'<tr class="paper"><td>paper</td><td></td>{"".join(paper)}' + (rt("paper", paper_rt) if runtime else "")
-        + "</tr>",
-        f'<tr class="diff"><td>ours &minus; paper</td><td></td>{"".join(diff)}' + ("<td></td>" if runtime else "")
-        + "</tr>"])
+        + "</tr>", last])
 
 
 def _runtime_html(runs: Sequence[RunRecord], paper: Mapping[tuple[str, str, str, str], float]) -> str:
@@ -227,16 +290,22 @@ def _qualitative_html(table: Table) -> str:
 
 def _runs_html(runs: Sequence[RunRecord]) -> str:
     out = ['<table class="num" id="runs"><tr><th>status</th><th>table</th><th>run folder</th><th>variant</th><th>C</th>'
-           '<th>stage</th><th>seed</th><th>code</th><th>metrics from</th><th>wandb (group / job type / tags)</th>'
-           '<th>note</th></tr>']
+           '<th>stage</th><th>seed</th><th>code</th><th>recipe</th><th>lineage (parent)</th><th>metrics from</th>'
+           '<th>wandb (group / job type / tags)</th><th>note</th></tr>']
     for run in runs:
         wb = run.wandb
         wandb_text = f"{wb.group} / {wb.job_type} / {', '.join(wb.tags)}" if wb is not None else "-"
+        recipe = "paper" if run.paper_recipe else "deviates: " + "; ".join(run.deviations)
+        lineage = run.config.get("lineage") or {}
+        parent = str(lineage.get("parent_run_dir") or lineage.get("parent_checkpoint") or "-") \
+            if isinstance(lineage, dict) else str(lineage)
         out.append(f'<tr data-status="{_e(run.status)}" data-run="{_e(run.path)}">'
                    f'<td class="status-{_e(run.status)}">{_e(run.status)}</td><td>{_e(table_of(run) or "-")}</td>'
                    f"<td>{_e(run.path)}</td>"
                    f"<td>{_e(run.variant)}</td><td>{_e(run.base_channel)}</td><td>{_e(run.stage)}</td>"
-                   f"<td>{_e(run.seed)}</td><td>{_e(run.code)}</td><td>{_e(run.metrics_source or '-')}</td>"
+                   f"<td>{_e(run.seed)}</td><td>{_e(run.code)}</td>"
+                   f'<td data-kind="recipe">{_e(recipe)}</td><td>{_e(parent)}</td>'
+                   f"<td>{_e(run.metrics_source or '-')}</td>"
                    f"<td>{_e(wandb_text)}</td><td>{_e(run.reason)}</td></tr>")
     out.append("</table>")
     return "\n".join(out)
@@ -254,13 +323,105 @@ def _curves_html(run: RunRecord) -> str:
             f'<p class="small">{_e(run.path)}</p><div class="curves">{body}</div>')
 
 
+_VERDICT_CLASS = {"paper's direction": "better", "against the paper": "worse"}
+_DASHES = ("", "5,3", "2,2", "8,3,2,3", "1,3")
+
+
+def _stats_html(stats: AblationStats) -> str:
+    """Per dataset: each variant's mean +- std (n), its difference to the full model with the interval, the verdict;
+    then the constant predictor and Kendall's tau against the paper's rows."""
+    titles = dict(VARIANTS)
+    datasets = list(dict.fromkeys(d for per in stats.summaries.values() for d in per))
+    if not datasets:
+        return '<p class="small">No finished ablation runs: no statistics.</p>'
+    out = []
+    for dataset in datasets:
+        metrics = [m for m in METRICS if any(m in per.get(dataset, {}) for per in stats.summaries.values())]
+        out.append(f"<h3>{_e(DATASET_TITLES.get(dataset, dataset))}</h3>")
+        out.append(f'<table class="num stats" id="stats-{_e(dataset)}"><tr><th>variant</th>'
+                   + "".join(f"<th>{_e(m)}</th>" for m in metrics) + "</tr>")
+        for variant, title in titles.items():
+            cells = []
+            for metric in metrics:
+                summary = stats.summaries.get(variant, {}).get(dataset, {}).get(metric)
+                if summary is None:
+                    cells.append("<td>-</td>")
+                    continue
+                lines = [f"{summary.mean:.2f} &plusmn; {summary.std:.2f} (n={summary.n})"]
+                diff = stats.differences.get(variant, {}).get(dataset, {}).get(metric)
+                cls = ""
+                if diff is not None:
+                    interval = (f"[{diff.low:+.2f}, {diff.high:+.2f}]" if diff.low is not None and diff.high is not None
+                                else "[no interval: n &lt; 2]")
+                    paper = f"; paper {diff.paper_diff:+.2f}" if diff.paper_diff is not None else ""
+                    lines.append(f"&Delta; {diff.diff:+.2f} {interval}{paper}")
+                    lines.append(_e(diff.verdict))
+                    cls = _VERDICT_CLASS.get(diff.verdict, "")
+                elif variant == FULL:
+                    lines.append("reference")
+                cells.append(f'<td data-table="stats" data-row="{_e(variant)}" data-kind="stats" '
+                             f'data-col="{_e(dataset)}/{_e(metric)}"'
+                             + (f' data-verdict="{_e(diff.verdict)}"' if diff is not None else "")
+                             + (f' class="{cls}"' if cls else "") + ">" + "<br>".join(lines) + "</td>")
+            out.append(f"<tr><td>{_e(title)}</td>{''.join(cells)}</tr>")
+        constant = stats.constant.get(dataset, {})
+        out.append("<tr><td>constant predictor</td>" + "".join(
+            f'<td data-table="stats" data-row="constant" data-kind="constant" data-col="{_e(dataset)}/{_e(m)}">'
+            f"{fmt(constant.get(m))}</td>" for m in metrics) + "</tr>")
+        taus = stats.tau.get(dataset, {})
+        tau_cells = []
+        for metric in metrics:
+            tau, n = taus.get(metric, (None, 0))
+            text = f"&tau; = {tau:+.2f} ({n} rows)" if tau is not None else (f"- ({n} rows)" if n else "no paper value")
+            tau_cells.append(f'<td data-table="stats" data-row="tau" data-kind="tau" data-col="{_e(dataset)}/'
+                             f'{_e(metric)}">{text}</td>')
+        out.append(f"<tr><td>Kendall&rsquo;s &tau; vs the paper</td>{''.join(tau_cells)}</tr></table>")
+    out.append(f'<p class="small">Per variant: mean &plusmn; sample standard deviation over seeds (n = seeds). '
+               f'&Delta; = variant &minus; full model with its {LEVEL:.0%} Welch interval over the two groups of '
+               f'seeds, and the paper&rsquo;s &Delta;. Verdict: the interval excludes 0 on the paper&rsquo;s side '
+               f'(paper&rsquo;s direction), on the other side (against the paper), or not at all / fewer than two '
+               f'seeds (not resolved). &tau;: rank agreement of our row means with the paper&rsquo;s numbers.</p>')
+    return "\n".join(out)
+
+
+def _overlay_html(runs: Sequence[RunRecord]) -> str:
+    """Train loss, validation MAE and learning rate of every finished-or-not ablation run on shared axes: one colour
+    per variant, one dash pattern per seed."""
+    order = [v for v, _ in VARIANTS]
+    chosen = [r for r in runs if table_of(r) == "ablation" and r.curves]
+    if not chosen:
+        return '<p class="small">No CSV curves (csv/metrics.csv) in the ablation runs.</p>'
+    variants = [v for v in order if any(r.variant == v for r in chosen)] + sorted(
+        {r.variant for r in chosen} - set(order))
+    colors = {v: _COLORS[i % len(_COLORS)] for i, v in enumerate(variants)}
+    seeds = list(dict.fromkeys(str(r.seed) for r in chosen))
+    legend = [(dict(VARIANTS).get(v, v), colors[v]) for v in variants]
+    charts = []
+    specs = [("train loss", "train/loss", "loss", True), ("validation MAE", "val/MAE", "MAE (% of N)", False)]
+    lr_keys = sorted({k for r in chosen for k in r.curves if k.startswith("lr-")})
+    specs += [(f"learning rate ({k[3:]})", k, "learning rate", True) for k in lr_keys]
+    for title, key, ylabel, log_y in specs:
+        series, styles = {}, {}
+        for run in chosen:
+            if key in run.curves:
+                name = f"{run.variant} seed {run.seed} ({run.path.name})"
+                series[name] = run.curves[key]
+                styles[name] = (colors[run.variant], _DASHES[seeds.index(str(run.seed)) % len(_DASHES)])
+        chart = svg_chart(series, title, "training step", 560, 260, ylabel, styles, legend, log_y) if series else ""
+        if chart:
+            charts.append(f'<figure data-curve="{_e(key)}">{chart}</figure>')
+    return ('<div class="curves" id="overlay">' + "".join(charts) + "</div>"
+            + f'<p class="small">One colour per variant, one dash pattern per seed (seeds in order: '
+            + _e(", ".join(seeds)) + "). Hover a line for its run.</p>")
+
+
 def render_html(runs: Sequence[RunRecord], tables: Sequence[Table], paper: Mapping[tuple[str, str, str, str], float],
-                title: str, inputs: Sequence[str]) -> str:
+                title: str, inputs: Sequence[str], stats: AblationStats | None = None) -> str:
     """The dashboard as one HTML document."""
     counts: dict[str, int] = {}
     for run in runs:
         counts[run.status] = counts.get(run.status, 0) + 1
-    warnings = [w for t in tables for w in t.warnings]
+    warnings = [w for t in tables for w in t.warnings] + (stats.warnings if stats is not None else [])
     parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">', f"<title>{_e(title)}</title>",
              f"<style>{_CSS}</style>", f"<script>{_SCRIPT}</script>", "</head>",
              f'<body data-runs="{len(runs)}">', f"<h1>{_e(title)}</h1>",
@@ -271,6 +432,9 @@ def render_html(runs: Sequence[RunRecord], tables: Sequence[Table], paper: Mappi
                                                                        for w in warnings) + "</div>")
     parts.append("<h2>Tables</h2>")
     parts += [_table_html(t) for t in tables]
+    if stats is not None:
+        parts += ["<h2>Ablation: what was resolved</h2>", _stats_html(stats),
+                  "<h2>Ablation: learning curves</h2>", _overlay_html(runs)]
     parts += ["<h2>Inference time per frame</h2>", _runtime_html(runs, paper)]
     parts.append("<h2>Qualitative comparison</h2>")
     parts += [_qualitative_html(t) for t in tables]

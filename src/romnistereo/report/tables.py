@@ -3,7 +3,9 @@
 Rows are identified from the run configs (variant, C = ``model.base_channel``, stage); a cell's value is the mean
 over the finished runs of that row (seeds), with their count. The paper's numbers ship with the package
 (``paper_results.csv``, long form ``table,method,setting,dataset,metric,value``). Every difference is
-``ours - paper``; all metrics are errors, so a negative difference is better than the paper.
+``ours - paper``; all metrics are errors, so a negative difference is better than the paper. A difference is given
+only for rows whose runs all record ``recipe: {paper: true}`` in their config (data, epochs, validation frames,
+iterations as the paper's); other rows name their deviations instead, and stand beside the paper's numbers.
 """
 
 from __future__ import annotations
@@ -77,10 +79,12 @@ def main_method(channels: int, stage: str) -> str:
 
 @dataclass
 class Cell:
-    """Our mean over ``n`` finished runs, the paper's value, and ``ours - paper``."""
+    """Our mean over ``n`` finished runs, the paper's value, and ``ours - paper`` when the runs followed its recipe."""
 
     values: list[float] = field(default_factory=list)
     paper: float | None = None
+    #: Whether every run behind the cell followed the paper's recipe (only then is ``ours - paper`` like with like).
+    paper_recipe: bool = False
 
     @property
     def n(self) -> int:
@@ -100,7 +104,9 @@ class Cell:
     @property
     def diff(self) -> float | None:
         ours = self.ours
-        return ours - self.paper if ours is not None and self.paper is not None else None
+        if ours is None or self.paper is None or not self.paper_recipe:
+            return None
+        return ours - self.paper
 
 
 @dataclass
@@ -135,6 +141,16 @@ class Row:
     @property
     def n(self) -> int:
         return len(self.runs)
+
+    @property
+    def paper_recipe(self) -> bool:
+        """Whether the row has finished runs and every one of them followed the paper's recipe."""
+        return bool(self.runs) and all(r.paper_recipe for r in self.runs)
+
+    @property
+    def deviations(self) -> list[str]:
+        """The deviations from the paper's recipe that the row's finished runs record, each once."""
+        return list(dict.fromkeys(d for r in self.runs if not r.paper_recipe for d in r.deviations))
 
 
 @dataclass
@@ -188,6 +204,8 @@ def _fill(row: Row, runs: Sequence[RunRecord]) -> None:
         if isinstance(seconds, (int, float)) and math.isfinite(seconds):
             row.runtime.values.append(float(seconds))
             row.runtime.devices.append(str(run.timing.get("device") or "?"))
+    for cell in row.cells.values():
+        cell.paper_recipe = row.paper_recipe
 
 
 def build_ablation(runs: Sequence[RunRecord], paper: Mapping[tuple[str, str, str, str], float]) -> Table:
@@ -343,6 +361,11 @@ def ours_text(cell: Cell) -> str:
     return fmt(cell.ours) + (f" (n={cell.n})" if cell.n > 1 else "")
 
 
+def deviations_text(row: Row) -> str:
+    """The deviations from the paper's recipe of a row's runs, for the line that replaces ``ours - paper``."""
+    return "; ".join(row.deviations) or "-"
+
+
 def runtime_texts(row: Row) -> tuple[str, str]:
     """(ours with the machine it was measured on, the paper's with its machine)."""
     rt = row.runtime
@@ -383,11 +406,17 @@ def table_markdown(table: Table) -> str:
                                              *([ours_rt] if runtime else [])]) + " |")
             lines.append("| " + " | ".join(["paper", "", *(fmt(row.cells[c].paper) for c in columns),
                                              *([paper_rt] if runtime else [])]) + " |")
-            lines.append("| " + " | ".join(["ours - paper", "", *(fmt(row.cells[c].diff, True) for c in columns),
-                                             *([""] if runtime else [])]) + " |")
+            if row.runs and not row.paper_recipe:
+                lines.append("| " + " | ".join(["not the paper's recipe", "", deviations_text(row),
+                                                 *([""] * (len(columns) - 1 + (1 if runtime else 0)))]) + " |")
+            else:
+                lines.append("| " + " | ".join(["ours - paper", "", *(fmt(row.cells[c].diff, True) for c in columns),
+                                                 *([""] if runtime else [])]) + " |")
         lines.append("")
     lines.append("Values in % of N (the paper's metrics); ours - paper < 0 is better than the paper. "
-                 "(n=k): mean over k finished runs (seeds); failed or unfinished runs are not averaged in.")
+                 "(n=k): mean over k finished runs (seeds); failed or unfinished runs are not averaged in. "
+                 "ours - paper only for rows whose runs record the paper's recipe; other rows name their deviations, "
+                 "and what carries across data is the ordering of the rows.")
     if table.name == MAIN:
         lines.append(f"Run time: our median seconds per frame of the test phase on the machine named; the paper's "
                      f"on an {PAPER_MACHINE}.")
@@ -422,8 +451,12 @@ def table_latex(table: Table) -> str:
                        + (f" & {fmt(rt.ours)}" if runtime else "") + " \\\\")
             out.append("\\quad paper & " + " & ".join(fmt(row.cells[c].paper) for c in columns)
                        + (f" & {fmt(rt.paper)}" if runtime else "") + " \\\\")
-            out.append("\\quad $\\Delta$ & " + " & ".join(fmt(row.cells[c].diff, True) for c in columns)
-                       + (" & " if runtime else "") + " \\\\")
+            if row.runs and not row.paper_recipe:
+                out.append(f"\\quad not the paper's recipe & \\multicolumn{{{ncols - 1}}}{{l}}"
+                           f"{{{_tex(deviations_text(row))}}} \\\\")
+            else:
+                out.append("\\quad $\\Delta$ & " + " & ".join(fmt(row.cells[c].diff, True) for c in columns)
+                           + (" & " if runtime else "") + " \\\\")
             out.append("\\midrule" if row is not table.rows[-1] else "\\bottomrule")
         out += ["\\end{tabular}", ""]
     if table.name == MAIN:
