@@ -173,15 +173,21 @@ class Runner:
         opt = torch.optim.AdamW(net.parameters(), lr=5e-4, weight_decay=1e-5, eps=1e-8)
         il, gl = [imgs[:, i] for i in range(4)], list(grids)
 
+        # CUDA runs asynchronously: without a sync at each boundary a phase's time is its launch time only.
+        mark = self.sync if phases is not None else (lambda: None)
+
         def run() -> Any:
             t0 = time.perf_counter()
             preds = net(il, gl, iters) if official else net(imgs, grids, iters)
             loss = sequence_loss(preds, self.gt, self.valid)
+            mark()
             t1 = time.perf_counter()
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            mark()
             t2 = time.perf_counter()
             opt.step()
+            mark()
             t3 = time.perf_counter()
             if phases is not None:
                 for k, v in (("forward_s", t1 - t0), ("backward_s", t2 - t1), ("optimizer_s", t3 - t2)):
