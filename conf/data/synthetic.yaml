@@ -14,10 +14,13 @@ num_invdepth: 64
 phi_deg: 45.0
 use_rgb: ${model.use_rgb}
 augment: true
+# Validation on a held-out 10 % of the generated train split (removed from training; val/<name>/... metrics):
+# generated data has no paper recipe to keep whole. val_fraction=0 validates on training frames instead.
 val_fraction: 0.1
 val_mode: every
 max_train_frames: null
-max_val_frames: 8
+max_val_frames: 8            # per validation set; 0 = no validation
+shared_grids: null           # or first: every training frame swept with the first train set's grids
 max_test_frames: null
 batch_size: 1
 num_workers: null

@@ -1,8 +1,17 @@
 """LightningDataModules: the five real datasets, their combinations, and the synthetic presets.
 
-A DataModule trains on the train split of one or more datasets (combined, each indexing its own frames),
-validates on a held-out part of those train splits, and tests on the test split of every configured test set,
-separately (``test/<name>/...`` metrics).
+A DataModule trains on the train split of one or more datasets (combined, each indexing its own frames) and tests
+on the test split of every configured test set, separately (``test/<name>/...`` metrics). Validation never uses
+test frames; its source (:attr:`OmniMVSDataModule.val_source`) is either
+
+* ``"train_subset"`` (``val_fraction: 0``, the real datasets' default): ``max_val_frames`` evenly spaced frames
+  of each train split, which stay in training, validated without augmentation and logged as
+  ``val/<name>_train/...``: a fit check on frames the model trains on, which takes no frames from the recipe; or
+* ``"held_out"`` (``val_fraction > 0``): those frames are removed from training (:class:`ValidationHoldout`),
+  logged as ``val/<name>/...``; or ``"none"`` (``max_val_frames: 0``).
+
+The training loader is :class:`~romnistereo.data.loading.ResumableDataLoader` over an
+:class:`~romnistereo.data.loading.EpochSampler`: augmentation drawn per (seed, epoch, frame), exact mid-epoch resume.
 """
 
 from __future__ import annotations
@@ -18,10 +27,11 @@ from typing import Any, Protocol
 
 import lightning as L
 import torch
-from torch.utils.data import ConcatDataset, DataLoader, DistributedSampler, Sampler
+from torch.utils.data import DataLoader, DistributedSampler, Sampler
 
+from romnistereo.data.loading import EpochSampler, FrameConcat, ResumableDataLoader, default_num_workers
 from romnistereo.data.omnimvs import OmniMVSDataset, OmniMVSOptions
-from romnistereo.data.splits import ValidationHoldout
+from romnistereo.data.splits import REAL_SPLITS, ValidationHoldout
 from romnistereo.data.transforms import AugmentOptions
 from romnistereo.geometry.sweep import default_cache_dir
 
@@ -66,14 +76,21 @@ class OmniMVSDataModule(L.LightningDataModule):
         root: folder holding the dataset folders.
         train_sets: names trained on together (e.g. ``[omnihouse, sunny]`` for fine-tuning).
         test_sets: names tested on, each separately.
-        val_sets: names validated on (held-out train frames); default: the train sets.
+        val_sets: names validated on (train frames, see the module docstring); default: the train sets.
         equirect_size: ``(H, W)`` of the output panorama; num_invdepth: N; phi_deg: latitude range.
         use_rgb: three input channels instead of grey.
         augment: photometric jitter and eraser on training frames.
-        val_fraction / val_mode: the validation hold-out (see :class:`ValidationHoldout`).
-        max_train_frames / max_val_frames / max_test_frames: cap each set's frames (a quick run), None = all.
+        val_fraction / val_mode: 0 validates on a subset of the training frames; > 0 holds that share of the train
+            split out of training for validation (see :class:`ValidationHoldout`).
+        max_train_frames / max_test_frames: cap each set's frames (a quick run), None = all.
+        max_val_frames: validation frames per set: the evenly spaced training frames of ``val_fraction: 0``, or
+            the first held-out ones; None = all, 0 = no validation.
+        shared_grids: None sweeps each frame with its own dataset's grids; ``"first"`` sweeps every training frame
+            with the first train set's grids, as the official ``MultiDataset`` does (validation and test frames keep
+            their own).
         batch_size: frames per batch (the paper: 1).
-        num_workers: loader processes; None = min(4, CPUs - 1) (0 on a one-core machine).
+        num_workers: loader processes; None = :func:`~romnistereo.data.loading.default_num_workers` (the CPUs
+            this process may use, minus one, at most 4).
         pin_memory: None = when CUDA is available.
         cache_dir: where the sweep grids are cached (default :func:`default_cache_dir`).
         seed: augmentation seed.
@@ -90,11 +107,12 @@ class OmniMVSDataModule(L.LightningDataModule):
         phi_deg: float = 45.0,
         use_rgb: bool = False,
         augment: bool = True,
-        val_fraction: float = 0.05,
+        val_fraction: float = 0.0,
         val_mode: str = "every",
         max_train_frames: int | None = None,
         max_val_frames: int | None = None,
         max_test_frames: int | None = None,
+        shared_grids: str | None = None,
         batch_size: int = 1,
         num_workers: int | None = None,
         pin_memory: bool | None = None,
@@ -111,11 +129,16 @@ class OmniMVSDataModule(L.LightningDataModule):
         self.phi_deg = float(phi_deg)
         self.use_rgb = use_rgb
         self.augment = augment
-        self.holdout = ValidationHoldout(fraction=val_fraction, mode=val_mode)  # type: ignore[arg-type]
+        try:
+            self.holdout = ValidationHoldout(fraction=val_fraction, mode=val_mode)  # type: ignore[arg-type]
+        except ValueError as err:
+            raise ValueError(f"data.val_fraction / data.val_mode: {err}") from err
         self.max_frames = {"train": max_train_frames, "val": max_val_frames, "test": max_test_frames}
+        if shared_grids not in (None, "first"):
+            raise ValueError(f"data.shared_grids must be null (each dataset's own grids) or 'first', got {shared_grids!r}")
+        self.shared_grids = shared_grids
         self.batch_size = batch_size
-        cpus = os.cpu_count() or 1
-        self.num_workers = min(4, cpus - 1) if num_workers is None else num_workers
+        self.num_workers = default_num_workers() if num_workers is None else num_workers
         self.pin_memory = torch.cuda.is_available() if pin_memory is None else pin_memory
         self.cache_dir = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
         self.seed = seed
@@ -124,8 +147,64 @@ class OmniMVSDataModule(L.LightningDataModule):
     # -- names -------------------------------------------------------------------------------------------------
 
     @property
+    def val_source(self) -> str:
+        """``"train_subset"``, ``"held_out"`` or ``"none"`` (see the module docstring)."""
+        if self.max_frames["val"] == 0:
+            return "none"
+        return "held_out" if self.holdout.fraction > 0 else "train_subset"
+
+    @property
     def val_names(self) -> list[str]:
-        return list(self.val_sets) if self.holdout.fraction > 0 else []
+        """The validation sets' labels, one per validation loader: ``<name>_train`` for a subset of the training
+        frames, ``<name>`` for held-out frames (the ``val/<label>/...`` metric names)."""
+        if self.val_source == "none":
+            return []
+        suffix = "_train" if self.val_source == "train_subset" else ""
+        return [f"{name}{suffix}" for name in self.val_sets]
+
+    def val_description(self) -> str:
+        """One line for the logs: what the validation numbers are measured on."""
+        if self.val_source == "none":
+            return "no validation (data.max_val_frames=0)"
+        counts = ", ".join(f"{ds.name} {len(ds)}" for ds in self.datasets("val"))
+        if self.val_source == "train_subset":
+            return (f"validation on training frames (evenly spaced, unaugmented; still trained on): {counts} "
+                    "frames; data.val_fraction > 0 holds frames out instead")
+        return f"validation on frames held out of training (data.val_fraction={self.holdout.fraction}): {counts} frames"
+
+    def recipe_deviations(self) -> list[str]:
+        """Where this data differs from the paper's data recipe, by name, for the run's recipe record.
+
+        The contract: a sorted list drawn from
+
+        * ``"data"``: the train frames are not the whole official train split(s) of the paper's datasets (another
+          dataset, synthetic data, ``max_train_frames``, a dataset folder with its own split), or the samples
+          differ from the paper's (no augmentation, RGB input, panorama other than 160 x 640 at +-45 deg,
+          N != 192, batch size != 1);
+        * ``"validation frames"``: frames were held out of training (``val_fraction > 0``);
+        * ``"grids"``: several train sets each swept with their own grids, where the official training sweeps all
+          with the first set's (``shared_grids: first``).
+
+        An empty list: the data follows the paper. Which datasets a stage trains on (OmniThings, or OmniHouse +
+        Sunny) is the experiment's business, not checked here.
+        """
+        out: set[str] = set()
+        official = all(name in REAL_SPLITS for name in self.train_sets) and self.max_frames["train"] is None
+        for ds in self._sets.get("train", []):  # built: their frames must be the official split
+            official &= ds.name in REAL_SPLITS and set(REAL_SPLITS[ds.name].train) == set(ds.frames)
+        if self.holdout.fraction > 0:
+            out.add("validation frames")
+        samples = (self.augment and not self.use_rgb and self.equirect_size == (160, 640) and self.phi_deg == 45.0
+                   and self.num_invdepth == 192 and self.batch_size == 1)
+        if not (official and samples and self._official_data()):
+            out.add("data")
+        if len(self.train_sets) > 1 and self.shared_grids != "first":
+            out.add("grids")
+        return sorted(out)
+
+    def _official_data(self) -> bool:
+        """Whether the datasets are the released ones (a subclass of generated data says no)."""
+        return True
 
     @property
     def test_names(self) -> list[str]:
@@ -136,7 +215,7 @@ class OmniMVSDataModule(L.LightningDataModule):
 
     # -- datasets ----------------------------------------------------------------------------------------------
 
-    def options(self, train: bool) -> OmniMVSOptions:
+    def options(self, train: bool, grids_name: str | None = None) -> OmniMVSOptions:
         return OmniMVSOptions(
             equirect_size=self.equirect_size,
             num_invdepth=self.num_invdepth,
@@ -147,14 +226,25 @@ class OmniMVSDataModule(L.LightningDataModule):
             seed=self.seed,
             require_gt=True,
             holdout=self.holdout,
+            grids_name=grids_name,
         )
 
     def make_dataset(self, name: str, split: str) -> OmniMVSDataset:
-        ds = OmniMVSDataset(self.dataset_dir(name), split, self.options(split == "train"), name=name)
+        """The frames of ``name`` for ``split`` (``train``, ``val`` or ``test``), capped by ``max_<split>_frames``."""
+        train = split == "train"
+        grids = self.train_sets[0] if train and self.shared_grids == "first" else None
+        options = self.options(train, grids)
         cap = self.max_frames.get(split)
+        if split == "val" and self.val_source == "train_subset":
+            frames = self.make_dataset(name, "train").frames
+            n = len(frames)
+            k = n if cap is None else min(cap, n)
+            # Evenly spaced, each the middle of its n/k block: spread over the whole split, no RNG.
+            picked = [frames[(2 * i + 1) * n // (2 * k)] for i in range(k)]
+            return OmniMVSDataset(self.dataset_dir(name), picked, options, name=name)
+        ds = OmniMVSDataset(self.dataset_dir(name), split, options, name=name)
         if cap is not None and len(ds) > cap:
-            ds = OmniMVSDataset(self.dataset_dir(name), list(ds.frames[:cap]), self.options(split == "train"),
-                                name=name)
+            ds = OmniMVSDataset(self.dataset_dir(name), list(ds.frames[:cap]), options, name=name)
         return ds
 
     def setup(self, stage: str | None = None) -> None:
@@ -162,10 +252,10 @@ class OmniMVSDataModule(L.LightningDataModule):
         wanted: dict[str, list[str]] = {}
         if stage in (None, "fit"):
             wanted["train"] = self.train_sets
-            wanted["val"] = self.val_names
+            wanted["val"] = self.val_sets if self.val_source != "none" else []
         if stage in (None, "fit", "test", "validate"):
             wanted["test"] = self.test_sets
-            wanted.setdefault("val", self.val_names)
+            wanted.setdefault("val", self.val_sets if self.val_source != "none" else [])
         for split, names in wanted.items():
             if split not in self._sets:
                 self._sets[split] = [self.make_dataset(n, split) for n in names]
@@ -178,7 +268,7 @@ class OmniMVSDataModule(L.LightningDataModule):
     def sweep_grids(self) -> dict[str, torch.Tensor]:
         """Sweep grids [4, H/2, W/2, N/2, 2] per dataset name (cached on disk, keyed by calibration)."""
         grids: dict[str, torch.Tensor] = {}
-        names = dict.fromkeys(self.train_sets + self.val_names + self.test_sets)
+        names = dict.fromkeys(self.train_sets + self.val_sets + self.test_sets)
         for name in names:
             ds = next((d for s in self._sets.values() for d in s if d.name == name), None)
             if ds is None:
@@ -190,33 +280,39 @@ class OmniMVSDataModule(L.LightningDataModule):
 
     def _loader(self, dataset: torch.utils.data.Dataset, kind: str) -> DataLoader:
         # The DataModule shards the data itself under DDP (the trainer configs set use_distributed_sampler: false).
-        # Training: shuffled DistributedSampler. Validation runs inside fit, through the DDP-wrapped model, whose
+        # Training: EpochSampler, sharded and resumable (see romnistereo.data.loading). Validation runs inside fit,
+        # through the DDP-wrapped model, whose
         # forward broadcasts BatchNorm buffers: every rank needs the same batch count, so it is padded (a repeated
         # frame or two in the validation numbers). Test runs unwrapped: unpadded strides, every frame exactly once.
         rank, world = _distributed()
+        if kind == "train":
+            sampler = EpochSampler(len(dataset), seed=self.seed, shuffle=True, rank=rank,  # type: ignore[arg-type]
+                                   world_size=world)
+            return ResumableDataLoader(
+                dataset, batch_size=self.batch_size, sampler=sampler, num_workers=self.num_workers,
+                pin_memory=self.pin_memory, persistent_workers=self.num_workers > 0, collate_fn=collate,
+                drop_last=len(sampler) >= self.batch_size,
+            )
         sampler: Sampler[int] | None = None
         if world > 1:
             if kind == "test":
                 sampler = StridedEvalSampler(len(dataset), rank, world)  # type: ignore[arg-type]
             else:
-                sampler = DistributedSampler(dataset, world, rank, shuffle=kind == "train", seed=self.seed,
-                                             drop_last=kind == "train")
-        shuffle = kind == "train"
+                sampler = DistributedSampler(dataset, world, rank, shuffle=False)
         return DataLoader(
             dataset,
             batch_size=self.batch_size,
-            shuffle=shuffle and sampler is None,
+            shuffle=False,
             sampler=sampler,
             num_workers=self.num_workers,
             pin_memory=self.pin_memory,
             persistent_workers=self.num_workers > 0,
             collate_fn=collate,
-            drop_last=shuffle and len(dataset) >= self.batch_size,  # type: ignore[arg-type]
         )
 
-    def train_dataloader(self) -> DataLoader:
+    def train_dataloader(self) -> ResumableDataLoader:
         sets = self.datasets("train")
-        return self._loader(sets[0] if len(sets) == 1 else ConcatDataset(sets), "train")
+        return self._loader(sets[0] if len(sets) == 1 else FrameConcat(sets), "train")  # type: ignore[return-value]
 
     def val_dataloader(self) -> list[DataLoader]:
         return [self._loader(ds, "val") for ds in self.datasets("val")]
@@ -308,3 +404,6 @@ class SyntheticDataModule(OmniMVSDataModule):
     def setup(self, stage: str | None = None) -> None:
         self.prepare_data()  # idempotent; covers direct use without a Trainer
         super().setup(stage)
+
+    def _official_data(self) -> bool:
+        return False  # generated stand-ins, never the paper's data

@@ -27,6 +27,7 @@ import torch
 import yaml
 
 from romnistereo.data.io import DataFileError, read_image, read_invdepth
+from romnistereo.data.loading import split_index
 from romnistereo.data.splits import (
     SPLIT_NAMES,
     DatasetSplit,
@@ -142,6 +143,7 @@ class OmniMVSOptions:
         require_gt: every frame must have GT (checked at construction); otherwise missing GT gives NaN / invalid.
         return_raw: add ``raw_images`` (the uint8 images after augmentation) to each sample.
         holdout: how ``split='train'`` / ``'val'`` carve validation frames out of the official train split.
+        grids_name: the dataset whose sweep grids sweep these frames (the sample's ``grids``); None = this one.
         remove_gt_noise: mark infinite holes invalid (official default True).
         morph_win_size: closing window of the hole removal (official 5).
     """
@@ -158,6 +160,7 @@ class OmniMVSOptions:
     require_gt: bool = False
     return_raw: bool = False
     holdout: ValidationHoldout = field(default_factory=ValidationHoldout)
+    grids_name: str | None = None
     remove_gt_noise: bool = True
     morph_win_size: int = 5
 
@@ -223,7 +226,13 @@ class OmniMVSDataset(torch.utils.data.Dataset):
       the frame has no GT);
     * ``valid``: [H, W] bool, where ``gt`` may be used (all False without GT);
     * ``has_gt``: bool; ``frame``: int (1-based frame number); ``dataset``: str (the dataset name);
+    * ``grids``: str, the name of the sweep grids to run the frame with (the dataset's own unless
+      ``options.grids_name`` says otherwise);
     * ``raw_images`` (with ``return_raw``): [4, H_img, W_img, 3] uint8, the images after augmentation, grey tiled.
+
+    An item is an index, or an ``(index, epoch)`` pair (what :class:`~romnistereo.data.loading.EpochSampler`
+    yields): the augmentation of a frame is drawn from ``(options.seed, epoch, frame)`` only; a plain index uses the
+    epoch of :meth:`set_epoch`.
 
     Args:
         root: the dataset folder (holds ``config.yaml``).
@@ -407,12 +416,14 @@ class OmniMVSDataset(torch.utils.data.Dataset):
         return load_or_build_sweep_grids(self._rig, self._spec, cache_dir)
 
     def set_epoch(self, epoch: int) -> None:
-        """Change the augmentation draws per epoch (call before creating the epoch's DataLoader iterator)."""
+        """The epoch of items given as plain indices (direct use; a training loader passes the epoch per item)."""
         self._epoch = int(epoch)
 
-    def rng(self, frame: int) -> np.random.Generator:
-        """The augmentation generator of ``frame`` in the current epoch: independent of worker and sample order."""
-        return np.random.default_rng(np.random.SeedSequence([self._options.seed, self._epoch, frame]))
+    def rng(self, frame: int, epoch: int | None = None) -> np.random.Generator:
+        """The augmentation generator of ``frame`` in ``epoch`` (default: :meth:`set_epoch`'s): seeded by
+        ``(seed, epoch, frame)`` alone, so independent of workers, ranks and sample order."""
+        epoch = self._epoch if epoch is None else int(epoch)
+        return np.random.default_rng(np.random.SeedSequence([self._options.seed, epoch, frame]))
 
     # ------------------------------------------------------------------ loading
 
@@ -442,11 +453,11 @@ class OmniMVSDataset(torch.utils.data.Dataset):
         invdepth = crop_gt_rows(invdepth, h, path)
         return gt_to_index(invdepth, self._scale, self._options.remove_gt_noise, self._options.morph_win_size)
 
-    def load_sample(self, frame: int) -> dict[str, Any]:
-        """The sample of ``frame`` (see the class docstring)."""
+    def load_sample(self, frame: int, epoch: int | None = None) -> dict[str, Any]:
+        """The sample of ``frame`` with the augmentation of ``epoch`` (see the class docstring)."""
         raw = self.load_raw_images(frame)
         if self._options.augment:
-            raw = augment_images(raw, self.rng(frame), self._options.augmentation)
+            raw = augment_images(raw, self.rng(frame, epoch), self._options.augmentation)
         images = preprocess_images(raw, self._invalid_masks, self._options.use_rgb)
         h, w = self._spec.equirect_size
         gt = self.load_gt(frame)
@@ -461,6 +472,7 @@ class OmniMVSDataset(torch.utils.data.Dataset):
             "has_gt": gt is not None,
             "frame": int(frame),
             "dataset": self._name,
+            "grids": self._options.grids_name or self._name,
         }
         if self._options.return_raw:
             sample["raw_images"] = torch.from_numpy(np.stack([to_rgb(img) for img in raw]))
@@ -469,8 +481,9 @@ class OmniMVSDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self._frames)
 
-    def __getitem__(self, index: int) -> dict[str, Any]:
-        return self.load_sample(self._frames[index])
+    def __getitem__(self, item: int | tuple[int, int]) -> dict[str, Any]:
+        index, epoch = split_index(item)
+        return self.load_sample(self._frames[index], epoch)
 
     def __repr__(self) -> str:
         what = f"split={self._split!r}" if self._split else "frames=[...]"
