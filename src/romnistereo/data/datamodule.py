@@ -36,6 +36,11 @@ from romnistereo.data.transforms import AugmentOptions
 from romnistereo.geometry.sweep import default_cache_dir
 
 
+#: The datasets the paper trains on (OmniThings to pre-train, OmniHouse + Sunny to fine-tune); Cloudy and Sunset
+#: are test sets only.
+PAPER_TRAIN_SETS = ("omnithings", "omnihouse", "sunny")
+
+
 def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
     """Stack tensors, keep ``frame``/``dataset`` as lists (a batch may mix datasets)."""
     out: dict[str, Any] = {}
@@ -177,19 +182,20 @@ class OmniMVSDataModule(L.LightningDataModule):
 
         The contract: a sorted list drawn from
 
-        * ``"data"``: the train frames are not the whole official train split(s) of the paper's datasets (another
-          dataset, synthetic data, ``max_train_frames``, a dataset folder with its own split), or the samples
+        * ``"data"``: the train frames are not the whole official train split(s) of the paper's training datasets
+          (:data:`PAPER_TRAIN_SETS`; another dataset, synthetic data, ``max_train_frames``, a dataset folder with
+          its own split), or the samples
           differ from the paper's (no augmentation, RGB input, panorama other than 160 x 640 at +-45 deg,
           N != 192, batch size != 1);
         * ``"validation frames"``: frames were held out of training (``val_fraction > 0``);
         * ``"grids"``: several train sets each swept with their own grids, where the official training sweeps all
           with the first set's (``shared_grids: first``).
 
-        An empty list: the data follows the paper. Which datasets a stage trains on (OmniThings, or OmniHouse +
-        Sunny) is the experiment's business, not checked here.
+        An empty list: the data follows the paper. Which of the paper's sets a stage trains on (OmniThings, or
+        OmniHouse + Sunny) is the experiment's business, not checked here.
         """
         out: set[str] = set()
-        official = all(name in REAL_SPLITS for name in self.train_sets) and self.max_frames["train"] is None
+        official = all(name in PAPER_TRAIN_SETS for name in self.train_sets) and self.max_frames["train"] is None
         for ds in self._sets.get("train", []):  # built: their frames must be the official split
             official &= ds.name in REAL_SPLITS and set(REAL_SPLITS[ds.name].train) == set(ds.frames)
         if self.holdout.fraction > 0:
