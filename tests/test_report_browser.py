@@ -96,10 +96,10 @@ def test_screenshot_is_not_blank(dashboard: Path, tmp_path: Path) -> None:
     import numpy as np
 
     shot = tmp_path / "shot.png"
-    proc = chromium(dashboard, tmp_path / "profile", "--window-size=1280,4000", f"--screenshot={shot}")
+    proc = chromium(dashboard, tmp_path / "profile", "--window-size=1280,8000", f"--screenshot={shot}")
     assert proc.returncode == 0 and shot.is_file(), proc.stderr[-2000:]
     image = cv2.imread(str(shot))
-    assert image is not None and image.shape[:2] == (4000, 1280)
+    assert image is not None and image.shape[:2] == (8000, 1280)
     ink = (image.min(axis=2) < 200).mean()  # share of non-white pixels: text, table lines, figures
     assert 0.01 < ink < 0.9, ink
     # The embedded figures' orange (BGR 0,128,255) shows on screen, so the images were painted, not just decoded.

@@ -249,3 +249,28 @@ def test_dashboard_has_statistics_and_overlaid_curves(seeds: Path, tmp_path: Pat
         at = page.index(f'<figure data-curve="{key}">')
         assert f'data-series="{count}"' in page[at:at + 400], key
     assert 'class="legend">full model<' in page and 'class="ytick"' in page and "MAE (% of N)" in page
+
+
+def test_bars_show_each_variants_interval(seeds: Path, paper: dict[tuple[str, str, str, str], float]) -> None:
+    from romnistereo.report.html import mean_interval, svg_bars
+
+    # Seeds 10, 12, 14: 12 +- t(0.975, 2) * 2 / sqrt(3).
+    low, high = mean_interval(Summary([10.0, 12.0, 14.0]))
+    assert (low, high) == (pytest.approx(12.0 - 4.302653 * 2 / math.sqrt(3), abs=1e-5),
+                           pytest.approx(12.0 + 4.302653 * 2 / math.sqrt(3), abs=1e-5))
+    assert mean_interval(Summary([3.0])) is None
+    ablation, _ = build_tables(collect([seeds]), paper)
+    stats = ablation_stats(ablation, paper)
+    bars = [(v, stats.summaries[v]["omnithings"][">1"], "#000") for v in VALUES]
+    svg = svg_bars(bars, "OmniThings >1", ">1 (% of pixels)", stats.constant["omnithings"][">1"])
+    assert svg.count("<rect") == 1 + 5 and svg.count('class="errorbar"') == 5 and 'class="reference"' in svg
+    assert svg_bars([("one seed", Summary([3.0]), "#000")], "t", "y").count('class="errorbar"') == 0
+
+
+def test_axis_ticks_are_round() -> None:
+    from romnistereo.report.html import log_ticks, nice_ticks
+
+    assert nice_ticks(0.0, 82.0) == [0.0, 25.0, 50.0, 75.0]
+    assert nice_ticks(0.5, 1.0) == [0.6, 0.8, 1.0]
+    assert [round(10 ** t, 9) for t in log_ticks(0.0, 1.0)] == [1.0, 2.0, 5.0, 10.0]
+    assert [round(10 ** t, 9) for t in log_ticks(-4.0, 1.0)] == [1e-4, 1e-3, 1e-2, 0.1, 1.0, 10.0]

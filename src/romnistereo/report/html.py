@@ -17,7 +17,7 @@ from datetime import datetime
 from pathlib import Path
 
 from romnistereo.report.collect import METRICS, RunRecord
-from romnistereo.report.stats import FULL, LEVEL, AblationStats
+from romnistereo.report.stats import FULL, LEVEL, AblationStats, Summary, t_quantile
 from romnistereo.report.tables import (
     DATASET_TITLES,
     MAIN,
@@ -68,7 +68,7 @@ window.addEventListener('load', function () {
   var charts = Array.prototype.slice.call(document.querySelectorAll('svg.chart'));
   var drawn = charts.filter(function (c) {
     var box = c.getBoundingClientRect();
-    return box.width > 0 && box.height > 0 && c.querySelectorAll('polyline, circle').length > 0;
+    return box.width > 0 && box.height > 0 && c.querySelectorAll('polyline, circle, rect.bar').length > 0;
   }).length;
   document.body.setAttribute('data-charts-drawn', drawn + '/' + charts.length);
   document.body.setAttribute('data-rendered', 'true');
@@ -112,6 +112,14 @@ def nice_ticks(lo: float, hi: float, count: int = 5) -> list[float]:
     return ticks
 
 
+def log_ticks(lo: float, hi: float) -> list[float]:
+    """Ticks of a log10 axis spanning [lo, hi] (log10 values) at 1, 2, 5 x 10^k (only 10^k over many decades)."""
+    marks = (1.0, 2.0, 5.0) if hi - lo < 3 else (1.0,)
+    ticks = [k + math.log10(m) for k in range(math.floor(lo), math.ceil(hi) + 1) for m in marks]
+    ticks = [t for t in ticks if lo - 1e-9 <= t <= hi + 1e-9]
+    return ticks if len(ticks) >= 2 else [lo, hi]
+
+
 def _tick_text(value: float) -> str:
     return f"{value:.3g}" if value != 0 else "0"
 
@@ -152,7 +160,7 @@ def svg_chart(series: Mapping[str, Sequence[tuple[float, float]]], title: str, x
              f'data-title="{_e(title)}" data-series="{len(lines)}">',
              f'<text x="{left}" y="14" font-size="12" font-weight="600">{_e(title)}</text>',
              f'<rect x="{left}" y="{top}" width="{pw}" height="{ph}" fill="#fafafa" stroke="#999"/>']
-    for value in nice_ticks(y0, y1):
+    for value in log_ticks(y0, y1) if log_y else nice_ticks(y0, y1):
         y = py(value)
         label = _tick_text(10 ** value) if log_y else _tick_text(value)
         parts.append(f'<line x1="{left}" x2="{left + pw}" y1="{y:.1f}" y2="{y:.1f}" stroke="#e4e4e4"/>'
@@ -353,7 +361,7 @@ def _stats_html(stats: AblationStats) -> str:
                 if diff is not None:
                     interval = (f"[{diff.low:+.2f}, {diff.high:+.2f}]" if diff.low is not None and diff.high is not None
                                 else "[no interval: n &lt; 2]")
-                    paper = f"; paper {diff.paper_diff:+.2f}" if diff.paper_diff is not None else ""
+                    paper = f"; paper &Delta; {diff.paper_diff:+.2f}" if diff.paper_diff is not None else ""
                     lines.append(f"&Delta; {diff.diff:+.2f} {interval}{paper}")
                     lines.append(_e(diff.verdict))
                     cls = _VERDICT_CLASS.get(diff.verdict, "")
@@ -382,6 +390,104 @@ def _stats_html(stats: AblationStats) -> str:
                f'(paper&rsquo;s direction), on the other side (against the paper), or not at all / fewer than two '
                f'seeds (not resolved). &tau;: rank agreement of our row means with the paper&rsquo;s numbers.</p>')
     return "\n".join(out)
+
+
+def mean_interval(summary: Summary, level: float = LEVEL) -> tuple[float, float] | None:
+    """The t interval of a variant's mean over its seeds, or None for a single seed."""
+    if summary.n < 2:
+        return None
+    half = t_quantile(0.5 + level / 2.0, summary.n - 1) * summary.std / math.sqrt(summary.n)
+    return summary.mean - half, summary.mean + half
+
+
+def svg_bars(bars: Sequence[tuple[str, Summary, str]], title: str, ylabel: str, reference: float | None = None,
+             width: int = 300, height: int = 220) -> str:
+    """Bars of (label, summary, colour): the mean with its 95 % interval over seeds as an error bar, and a dashed
+    line at ``reference`` (the constant predictor)."""
+    if not bars:
+        return ""
+    intervals = [mean_interval(s) for _, s, _ in bars]
+    tops = [hi for iv in intervals if iv for hi in iv[1:]] + [s.mean for _, s, _ in bars]
+    tops += [reference] if reference is not None else []
+    lows = [iv[0] for iv in intervals if iv] + [0.0]
+    y0, y1 = min(lows), max(tops)
+    y1 = y1 if y1 > y0 else y0 + 1.0
+    ticks = nice_ticks(y0, y1)
+    if len(ticks) > 1 and ticks[-1] < y1:  # end the axis on a tick above the highest bar / reference
+        ticks.append(ticks[-1] + ticks[1] - ticks[0])
+    y1 = max(y1, ticks[-1])
+    left, right, top, bottom = 50, 8, 22, 34
+    pw, ph = width - left - right, height - top - bottom
+
+    def py(y: float) -> float:
+        return top + (1 - (y - y0) / (y1 - y0)) * ph
+
+    slot = pw / len(bars)
+    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" class="chart bars" '
+             f'data-title="{_e(title)}" data-series="{len(bars)}">',
+             f'<text x="{left}" y="14" font-size="12" font-weight="600">{_e(title)}</text>',
+             f'<rect x="{left}" y="{top}" width="{pw}" height="{ph}" fill="#fafafa" stroke="#999"/>']
+    for value in ticks:
+        y = py(value)
+        parts.append(f'<line x1="{left}" x2="{left + pw}" y1="{y:.1f}" y2="{y:.1f}" stroke="#e4e4e4"/>'
+                     f'<text x="{left - 5}" y="{y + 3:.1f}" font-size="10" text-anchor="end" class="ytick">'
+                     f'{_tick_text(value)}</text>')
+    parts.append(f'<text x="11" y="{top + ph / 2}" font-size="10" text-anchor="middle" '
+                 f'transform="rotate(-90 11 {top + ph / 2})">{_e(ylabel)}</text>')
+    for i, ((label, summary, color), interval) in enumerate(zip(bars, intervals)):
+        x = left + slot * i + slot * 0.15
+        w = slot * 0.7
+        y = py(summary.mean)
+        base = py(max(y0, 0.0))
+        parts.append(f'<rect x="{x:.1f}" y="{min(y, base):.1f}" width="{w:.1f}" height="{abs(base - y):.1f}" '
+                     f'fill="{color}" opacity="0.8" class="bar">'
+                     f"<title>{_e(label)}: {summary.mean:.3g} (n={summary.n})</title>"
+                     "</rect>")
+        if interval is not None:
+            cx = x + w / 2
+            lo, hi = py(interval[0]), py(interval[1])
+            parts.append(f'<line x1="{cx:.1f}" x2="{cx:.1f}" y1="{lo:.1f}" y2="{hi:.1f}" stroke="#222" '
+                         f'class="errorbar"/><line x1="{cx - 4:.1f}" x2="{cx + 4:.1f}" y1="{lo:.1f}" y2="{lo:.1f}" '
+                         f'stroke="#222"/><line x1="{cx - 4:.1f}" x2="{cx + 4:.1f}" y1="{hi:.1f}" y2="{hi:.1f}" '
+                         'stroke="#222"/>')
+        lx = x + w / 2
+        parts.append(f'<text x="{lx:.1f}" y="{top + ph + 12}" font-size="9" text-anchor="middle">{_e(label)}</text>'
+                     f'<text x="{lx:.1f}" y="{top + ph + 23}" font-size="9" text-anchor="middle">n={summary.n}</text>')
+    if reference is not None:
+        y = py(reference)
+        parts.append(f'<line x1="{left}" x2="{left + pw}" y1="{y:.1f}" y2="{y:.1f}" stroke="#555" '
+                     f'stroke-dasharray="4,3" class="reference"/><text x="{left + pw - 3}" y="{y - 3:.1f}" '
+                     f'font-size="9" text-anchor="end" fill="#555">constant predictor</text>')
+    parts.append("</svg>")
+    return "".join(parts)
+
+
+#: Bar labels short enough for a bar's width.
+_SHORT = {"interleaving": "interleave", "all_weighting": "all-weight", "no_grid_embedding": "w/o grid",
+          "zero_context": "w/o context", "full": "full"}
+
+
+def _bars_html(stats: AblationStats) -> str:
+    """Per dataset and metric: each variant's mean with its 95 % interval over seeds, beside the constant predictor."""
+    titles = _SHORT
+    colors = {v: _COLORS[i % len(_COLORS)] for i, v in enumerate(titles)}
+    out = []
+    for dataset in dict.fromkeys(d for per in stats.summaries.values() for d in per):
+        charts = []
+        for metric in METRICS:
+            bars = [(titles[v], stats.summaries[v][dataset][metric], colors[v]) for v in titles
+                    if metric in stats.summaries.get(v, {}).get(dataset, {})]
+            unit = "% of N" if metric in ("MAE", "RMS") else "% of pixels"
+            chart = svg_bars(bars, f"{DATASET_TITLES.get(dataset, dataset)} {metric}", f"{metric} ({unit})",
+                             stats.constant.get(dataset, {}).get(metric), width=340)
+            if chart:
+                charts.append(f'<figure data-bars="{_e(dataset)}/{_e(metric)}">{chart}</figure>')
+        if charts:
+            out.append('<div class="curves">' + "".join(charts) + "</div>")
+    if not out:
+        return ""
+    return "\n".join(out) + ('<p class="small">Bars: mean over seeds; error bars: its 95 % t interval (none for a '
+                              'single seed); dashed: the constant predictor on the same test frames.</p>')
 
 
 def _overlay_html(runs: Sequence[RunRecord]) -> str:
@@ -433,7 +539,7 @@ def render_html(runs: Sequence[RunRecord], tables: Sequence[Table], paper: Mappi
     parts.append("<h2>Tables</h2>")
     parts += [_table_html(t) for t in tables]
     if stats is not None:
-        parts += ["<h2>Ablation: what was resolved</h2>", _stats_html(stats),
+        parts += ["<h2>Ablation: what was resolved</h2>", _stats_html(stats), _bars_html(stats),
                   "<h2>Ablation: learning curves</h2>", _overlay_html(runs)]
     parts += ["<h2>Inference time per frame</h2>", _runtime_html(runs, paper)]
     parts.append("<h2>Qualitative comparison</h2>")
