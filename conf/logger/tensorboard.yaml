@@ -1,3 +1,5 @@
+# TensorBoard event files (plus CSV) under <run_dir>/tensorboard; needs the extra: pip install -e '.[tensorboard]'.
+# View with `tensorboard --logdir <run_dir>/tensorboard`.
 tensorboard:
   _target_: lightning.pytorch.loggers.TensorBoardLogger
   save_dir: ${paths.run_dir}
