@@ -221,7 +221,9 @@ def _table_html(table: Table) -> str:
         out.append("</table>")
     out.append('<p class="small">Values in % of N. Rows: ours (mean over the finished runs, n = their number), '
                'the paper, ours &minus; paper (green: better than the paper; all metrics are errors). Failed or '
-               'unfinished runs are counted in brackets and never averaged in.'
+               'unfinished runs are counted in brackets and never averaged in. ours &minus; paper only for rows whose '
+               'runs record the paper&rsquo;s recipe (config.yaml <code>recipe.paper</code>); other rows name their '
+               'deviations instead.'
                + (f' Run time: ours on the machine named (timing.json), the paper&rsquo;s on an {PAPER_MACHINE}.'
                   if table.name == MAIN else "") + "</p>")
     return "\n".join(out)
@@ -292,7 +294,8 @@ def _qualitative_html(table: Table) -> str:
         out.append(f"<tr><th>{_e(DATASET_TITLES.get(dataset, dataset))}</th>{''.join(cells)}</tr>")
     out.append("</table>")
     out.append('<p class="small">Each figure: the newest validation figure of the row&rsquo;s first finished run '
-               '(fisheye montage, predicted inverse depth, error map).</p>')
+               '(fisheye montage, predicted inverse depth, GT, error map) for the first validation frame, so the '
+               'same frame for every run with the same validation split.</p>')
     return "\n".join(out)
 
 
