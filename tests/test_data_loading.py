@@ -221,3 +221,63 @@ def test_the_datamodule_takes_its_default_workers_from_the_affinity(
     monkeypatch.setattr(loading.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
     monkeypatch.delenv("SLURM_CPUS_PER_TASK", raising=False)
     assert _datamodule(tiny_dataset().parent, num_workers=None).num_workers == 1
+
+
+# -------------------------------------------------------------------------------------- DDP
+
+_DDP_SCRIPT = '''
+import hashlib, json, sys
+import lightning as L
+import torch
+from romnistereo.data.datamodule import OmniMVSDataModule
+
+root, out, equi_h, equi_w, n_inv = sys.argv[1], sys.argv[2], *map(int, sys.argv[3:6])
+
+class Toy(L.LightningModule):
+    def __init__(self):
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.ones(()))
+        self.seen = []
+    def training_step(self, batch, batch_idx):
+        for f, img in zip(batch["frame"], batch["images"]):
+            self.seen.append([self.current_epoch, int(f), hashlib.sha256(img.numpy().tobytes()).hexdigest()[:16]])
+        return (self.w * batch["images"].mean()) ** 2
+    def configure_optimizers(self):
+        return torch.optim.SGD(self.parameters(), lr=0.1)
+
+dm = OmniMVSDataModule(root, ["tiny"], ["tiny"], equirect_size=(equi_h, equi_w), num_invdepth=n_inv, num_workers=1,
+                       max_val_frames=0, augment=True, seed=5)
+model = Toy()
+trainer = L.Trainer(accelerator="cpu", devices=2, strategy="ddp", max_epochs=2, logger=False, limit_val_batches=0,
+                    enable_progress_bar=False, enable_model_summary=False, enable_checkpointing=False,
+                    use_distributed_sampler=False)
+trainer.fit(model, datamodule=dm)
+with open(f"{out}.{trainer.global_rank}.json", "w") as fh:
+    json.dump(model.seen, fh)
+'''
+
+
+@pytest.mark.slow
+def test_under_ddp_each_frame_is_seen_once_an_epoch_with_its_own_draw(
+    tiny_dataset: Callable[..., Path], tmp_path: Path
+) -> None:
+    """Two gloo ranks (``strategy=ddp`` re-runs the script per rank), one persistent worker each."""
+    import json
+    import subprocess
+    import sys
+
+    root = tiny_dataset(frames=12, test=2).parent
+    script = tmp_path / "ddp_fit.py"
+    script.write_text(_DDP_SCRIPT)
+    out = tmp_path / "seen"
+    proc = subprocess.run([sys.executable, str(script), str(root), str(out), str(TINY_EQUI[0]), str(TINY_EQUI[1]),
+                           str(TINY_N)], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ranks = [json.loads(Path(f"{out}.{r}.json").read_text()) for r in range(2)]
+    assert len(ranks[0]) == len(ranks[1]) == 10  # 5 frames per rank and epoch
+    train = _datamodule(root, augment=True).datasets("train")[0]
+    for epoch in range(2):
+        frames = [f for seen in ranks for e, f, _ in seen if e == epoch]
+        assert sorted(frames) == list(range(1, 11))
+    for e, f, digest in ranks[0] + ranks[1]:
+        assert digest == _digest(train[(train.frames.index(f), e)]["images"]), (e, f)

@@ -23,7 +23,7 @@ from collections.abc import Iterator, Sequence
 from typing import Any
 
 import torch
-from torch.utils.data import DataLoader, Dataset, Sampler
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 #: A training item: ``(index into the dataset, epoch)``.
 EpochIndex = tuple[int, int]
@@ -88,8 +88,11 @@ class FrameConcat(Dataset):
         return self.datasets[which][(local, epoch) if epoch is not None else local]
 
 
-class EpochSampler(Sampler[EpochIndex]):
+class EpochSampler(DistributedSampler):
     """Training order: ``(index, epoch)`` pairs, shuffled per epoch, sharded over ranks, resumable mid-epoch.
+
+    A ``DistributedSampler`` by type only, so that Lightning (``use_distributed_sampler``) never wraps it in a
+    second, sharding one; everything it does is its own.
 
     Args:
         length: frames in the dataset.
@@ -103,6 +106,8 @@ class EpochSampler(Sampler[EpochIndex]):
             raise ValueError("EpochSampler needs at least one frame")
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} outside the world size {world_size}")
+        super().__init__(range(length), num_replicas=world_size, rank=rank, shuffle=shuffle, seed=seed,
+                         drop_last=True)
         self.length = int(length)
         self.seed = int(seed)
         self.shuffle = bool(shuffle)
@@ -127,7 +132,7 @@ class EpochSampler(Sampler[EpochIndex]):
         generator = torch.Generator().manual_seed(self.seed + int(epoch))
         return torch.randperm(self.length, generator=generator).tolist()
 
-    def __iter__(self) -> Iterator[EpochIndex]:
+    def __iter__(self) -> Iterator[EpochIndex]:  # type: ignore[override]
         # The order is fixed when the iterator is made, so the workers' prefetching cannot race a later set_epoch.
         remaining = self.order(self.epoch)[self.skip :]
         usable = len(remaining) // self.world_size * self.world_size
