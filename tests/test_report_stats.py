@@ -217,6 +217,7 @@ def test_non_recipe_rows_show_deviations_not_a_difference(seeds: Path,
     assert cells["interleaving"].diff is None and cells["all_weighting"].diff is None
     assert cells["interleaving"].ours == 22.0 and cells["interleaving"].paper == 38.84  # still side by side
     assert cells["full"].diff == pytest.approx(12.0 - 35.61)
+    assert not [w for w in ablation.warnings if "recipe" in w], ablation.warnings  # named per row, not warned
     md = table_markdown(ablation)
     lines = md.splitlines()
     at = next(i for i, ln in enumerate(lines) if ln.startswith("| **opposite interleaving** (ours)"))

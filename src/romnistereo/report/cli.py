@@ -78,7 +78,7 @@ def _run_summary(run: RunRecord) -> dict[str, object]:
     return {"path": str(run.path), "status": run.status, "reason": run.reason, "table": table_of(run),
             "task_name": run.task_name,
             "variant": run.variant, "C": run.base_channel, "stage": run.stage, "seed": run.seed, "group": run.group,
-            "code": run.code, "recipe": {"paper": run.paper_recipe, "deviations": run.deviations},
+            "code": run.code, "recipe": {**run.recipe, "paper": run.paper_recipe, "deviations": run.deviations},
             "lineage": _lineage(run), "metrics_source": run.metrics_source, "metrics": run.metrics,
             "timing": run.timing,
             "baseline": run.baseline, "images": {k: str(v) for k, v in run.images.items()},

@@ -40,6 +40,8 @@ ABLATION, MAIN = "ablation", "main"
 #: Config keys that legitimately differ between the runs of one table (the swept keys and per-run bookkeeping).
 IGNORED_KEYS = ("variant", "model.base_channel", "stage", "seed", "data.seed", "paths", "task_name", "group", "tags",
                 "lineage", "run_name", "code", "resume", "overwrite", "init_from",
+                # derived from trainer / data / module keys, which warn themselves; a row names its deviations
+                "recipe",
                 # the wandb logger's copies of run_name / tags / group / stage
                 "logger.wandb.name", "logger.wandb.tags", "logger.wandb.group", "logger.wandb.job_type")
 #: ... and what a variant implies (ablation table).
