@@ -1,4 +1,4 @@
-# Checkpoints every epoch plus a crash-safe last.ckpt every few steps; LR monitor; Rich progress; visualisation.
+# Checkpoints every epoch plus a crash-safe last.ckpt every checkpoint_every_n_steps; LR monitor; Rich progress; visualisation.
 model_checkpoint:
   _target_: lightning.pytorch.callbacks.ModelCheckpoint
   dirpath: ${paths.run_dir}/checkpoints
@@ -8,14 +8,15 @@ model_checkpoint:
   every_n_epochs: 1
   save_last: true
   save_on_train_epoch_end: true
+# last.ckpt refreshed every checkpoint_every_n_steps training steps (conf/train.yaml), written atomically.
 last_checkpoint:
   _target_: lightning.pytorch.callbacks.ModelCheckpoint
   dirpath: ${paths.run_dir}/checkpoints
   filename: "step{step:08d}"
   auto_insert_metric_name: false
-  save_top_k: 1
-  every_n_train_steps: 50
-  save_last: false
+  save_top_k: 0
+  every_n_train_steps: ${checkpoint_every_n_steps}
+  save_last: true
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step

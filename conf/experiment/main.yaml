@@ -17,6 +17,8 @@ model:
 module:
   # For this budget: a lower rate starts to match too late in the 6.5 minutes, a much higher one may never.
   lr: 1.4e-3
+# The CPU main job: a step lasts a fraction of a second, so its crash-safe save comes more often.
+checkpoint_every_n_steps: 50
 trainer:
   # Training ends by time, not by epochs: the one-cycle schedule is laid out over 100 epochs so that the rate stays
   # near its peak for the epochs that fit (annealing it within them trains less far in this budget).

@@ -19,8 +19,8 @@ num_invdepth: ${data.num_invdepth}  # N follows the data (192 in the paper)
 corr_levels: 4
 corr_radius: 4
 iters: 12                    # recurrent iterations (train and eval in the paper)
-mixed_precision: false       # CUDA fp16 autocast as the official code; no effect on CPU
-precision: fp32              # fp32 | bf16 (autocast convs/matmuls to bfloat16, CPU or CUDA; fast only with bf16 units)
+mixed_precision: false       # CUDA fp16 autocast as the official code; no effect on CPU. romni-train: set by precision=
+precision: fp32              # fp32 | bf16 (autocast convs/matmuls to bfloat16, CPU or CUDA; fast only with bf16 units). romni-train: set by precision=
 zero_beyond_last_plane: true # official context lookup quirk (zeros at/after the last plane); false = clamped
 seam_padding: zeros          # zeros (official) | circular (wrap the panorama's left/right seam)
 recompute: light             # training memory: none | light | cheap | all (what the backward pass recomputes; same gradients; memory and speed of each: BENCHMARKS.md)

@@ -6,7 +6,7 @@ max_steps: -1
 max_time: null
 accelerator: cpu
 devices: 1
-precision: 32-true
+precision: 32-true   # set by the top-level precision key (conf/train.yaml)
 gradient_clip_val: 1.0   # the official clip_grad_norm_(1.0)
 check_val_every_n_epoch: 1
 val_check_interval: null

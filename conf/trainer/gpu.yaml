@@ -2,4 +2,4 @@ defaults:
   - default
 accelerator: gpu
 devices: 1
-precision: 32-true   # bf16-mixed / 16-mixed on request
+precision: 32-true   # set by the top-level precision key (fp32 | bf16 | fp16-mixed), not here

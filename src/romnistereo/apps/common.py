@@ -1,4 +1,4 @@
-"""What the Hydra apps share: where the configs are, run-folder resolvers, checkpoint lookup."""
+"""What the Hydra apps share: where the configs are, run-folder resolvers (SLURM-aware), checkpoint lookup."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from romnistereo.training.lineage import RunFolderError, resolve_checkpoint, run_dir_of
+from romnistereo.training.lineage import RunFolderError, newest_checkpoint, resolve_checkpoint, run_dir_of
 
 #: The package holding the Hydra configs: the project's conf/ folder, installed under this name by the wheel and by
 #: the editable install alike (see setup.py).
@@ -55,29 +55,58 @@ def resolve_init_source(source: str, runs_dir: str | os.PathLike) -> Path:
     return Path(str(source)).expanduser()
 
 
+def slurm_job_tag() -> str | None:
+    """``slurm_<job id>`` (``slurm_<array job id>_<task id>`` for an array task) when this process is a SLURM batch
+    task (what Lightning's ``SLURMEnvironment`` detects: ``SLURM_NTASKS`` set, the job not named 'bash' or
+    'interactive'); None otherwise. A requeued job keeps its id, so its run folder survives the requeue."""
+    env = os.environ
+    if "SLURM_NTASKS" not in env or env.get("SLURM_JOB_NAME") in ("bash", "interactive"):
+        return None
+    if env.get("SLURM_ARRAY_JOB_ID") and env.get("SLURM_ARRAY_TASK_ID"):
+        return f"slurm_{env['SLURM_ARRAY_JOB_ID']}_{env['SLURM_ARRAY_TASK_ID']}"
+    job = env.get("SLURM_JOB_ID")
+    return f"slurm_{job}" if job else None
+
+
+def slurm_restart_count() -> int:
+    """How often SLURM has restarted (requeued) this job: ``SLURM_RESTART_COUNT``, 0 outside SLURM."""
+    try:
+        return int(os.environ.get("SLURM_RESTART_COUNT", "0") or 0) if slurm_job_tag() else 0
+    except ValueError:
+        return 0
+
+
+def _unset(resume: object) -> bool:
+    return resume in (None, "", "None", "null")
+
+
 def _run_dir_resolver(resume: object, default: str) -> str:
-    if resume in (None, "", "None", "null"):
-        return default
-    resolve_checkpoint(str(resume))  # fail early and clearly when there is nothing to resume
+    if _unset(resume):
+        tag = slurm_job_tag()
+        # Under SLURM the folder is named by the job, not the start time: a requeued job finds it again.
+        return str(Path(default).parent / tag) if tag else default
+    newest_checkpoint(str(resume))  # fail early and clearly when there is nothing to resume
     return str(run_dir_of(str(resume)))
 
 
-def _hydra_subdir_resolver(resume: object) -> str:
-    # A resumed run keeps its first .hydra/ and records the resume's config beside it.
-    if resume in (None, "", "None", "null"):
-        return ".hydra"
+def _restart_tag(resume: object) -> str | None:
     from datetime import datetime
 
-    return f".hydra/resume_{datetime.now():%Y-%m-%d_%H-%M-%S}_{os.getpid()}"
+    if not _unset(resume):
+        return f"resume_{datetime.now():%Y-%m-%d_%H-%M-%S}"
+    restarts = slurm_restart_count()
+    return f"requeue_{restarts}" if restarts else None
+
+
+def _hydra_subdir_resolver(resume: object) -> str:
+    # A resumed or requeued run keeps its first .hydra/ and records the new part's config beside it.
+    tag = _restart_tag(resume)
+    return ".hydra" if tag is None else f".hydra/{tag}_{os.getpid()}"
 
 
 def _log_version_resolver(resume: object) -> str:
     # A resumed run logs into a new sub-folder: CSVLogger would otherwise truncate the first part's metrics.csv.
-    if resume in (None, "", "None", "null"):
-        return ""
-    from datetime import datetime
-
-    return f"resume_{datetime.now():%Y-%m-%d_%H-%M-%S}"
+    return _restart_tag(resume) or ""
 
 
 def _wandb_offline_resolver() -> bool:

@@ -1,13 +1,16 @@
 """``romni-train``: fit RomniStereo, then test it on every configured test set.
 
 Everything of a run (resolved config, checkpoints, logs, ``metrics.json``) stays in its run folder, whose path is
-printed at the end. ``resume=RUN_DIR_OR_CKPT`` continues a killed run in its own folder.
+printed at the end. ``resume=RUN_DIR_OR_CKPT`` continues a killed run in its own folder from its newest checkpoint. Under SLURM the run
+folder is named by the job (``slurm_<job id>``) and a requeued job resumes there by itself. Bad input (a key, a file,
+a folder) is reported in a line naming it, with exit status 2; ``HYDRA_FULL_ERROR=1`` shows the traceback.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -19,24 +22,76 @@ import yaml
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from hydra.utils import instantiate
+from lightning.pytorch.plugins.environments import SLURMEnvironment
 from omegaconf import DictConfig, OmegaConf
 
 from romnistereo import __version__
+from romnistereo.accel import BACKENDS
 from romnistereo.apps.common import (
     RunFolderError,
     config_path,
     register_resolvers,
     resolve_checkpoint,
     resolve_init_source,
+    slurm_job_tag,
+    slurm_restart_count,
 )
 from romnistereo.apps.console import metrics_table
+from romnistereo.apps.inference import report_errors
+from romnistereo.geometry import ConfigError
 from romnistereo.training.checkpoint_io import AtomicCheckpointIO
-from romnistereo.training.lineage import RUN_CONFIG, init_from
+from romnistereo.training.lineage import RUN_CONFIG, init_from, newest_checkpoint
 from romnistereo.training.module import RomniStereoModule
+from romnistereo.training.precision import apply_precision, precision_plugin
+from romnistereo.training.recipe import recipe_record
 
 METRICS_FILE = "metrics.json"
 TIMING_FILE = "timing.json"
 BASELINE_FILE = "baseline_metrics.json"
+
+
+class TrainConfigError(ConfigError):
+    """A ``romni-train`` setting that cannot work; the message names the key and what to set."""
+
+
+#: Trainer keys that must be whole numbers (a typo such as ``trainer.max_steps=abc`` fails here, by name).
+_INT_TRAINER_KEYS = ("max_epochs", "max_steps", "num_nodes", "log_every_n_steps", "check_val_every_n_epoch",
+                     "accumulate_grad_batches", "num_sanity_val_steps")
+
+
+def _hydra_choice(group: str) -> str | None:
+    try:
+        return HydraConfig.get().runtime.choices.get(group)
+    except ValueError:  # composed without @hydra.main (tests, notebooks)
+        return None
+
+
+def validate_config(cfg: DictConfig) -> None:
+    """Refuse, by key, settings that would fail later with a traceback; set the precision keys (``precision``).
+
+    Raises:
+        TrainConfigError: a wrong type, an unknown backend, a GPU trainer without a GPU.
+        PrecisionError: see :func:`romnistereo.training.precision.apply_precision`.
+    """
+    for key in _INT_TRAINER_KEYS:
+        value = cfg.trainer.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
+            raise TrainConfigError(f"trainer.{key}={value!r}: expected a whole number (or null)")
+    every = cfg.get("checkpoint_every_n_steps")
+    if every is not None and (isinstance(every, bool) or not isinstance(every, int) or every < 0):
+        raise TrainConfigError(f"checkpoint_every_n_steps={every!r}: expected a whole number >= 0 (0: epoch ends only)")
+    backend = str(OmegaConf.select(cfg, "model.backend", default="auto"))
+    if backend not in BACKENDS:
+        raise TrainConfigError(f"model.backend={backend}: expected one of {', '.join(BACKENDS)}")
+    accelerator = str(cfg.trainer.get("accelerator", "auto"))
+    import torch
+
+    if accelerator in ("gpu", "cuda") and not torch.cuda.is_available():
+        experiment, trainer = _hydra_choice("experiment"), _hydra_choice("trainer")
+        chosen = f"experiment={experiment} chose trainer={trainer}" if trainer else f"trainer.accelerator={accelerator}"
+        raise TrainConfigError(f"{chosen}, but this machine has no CUDA GPU (torch.cuda.is_available() is False); "
+                               "override trainer=cpu to run it on the CPU")
+    apply_precision(cfg)
 
 
 def _is_child_process() -> bool:
@@ -99,14 +154,18 @@ def code_version() -> dict[str, Any]:
     return info
 
 
-def save_run_config(cfg: DictConfig, run_dir: Path, lineage: dict[str, Any] | None) -> None:
-    """The resolved config (with lineage) as ``<run>/config.yaml``; a resumed run keeps the first one."""
+def save_run_config(cfg: DictConfig, run_dir: Path, lineage: dict[str, Any] | None,
+                    recipe: dict[str, Any] | None = None) -> None:
+    """The resolved config (with lineage and the recipe record, see :mod:`romnistereo.training.recipe`) as
+    ``<run>/config.yaml``; a resumed run keeps the first one."""
     path = run_dir / RUN_CONFIG
     if path.exists():
         return
     doc = OmegaConf.to_container(cfg, resolve=True)
     assert isinstance(doc, dict)
     doc["code"] = code_version()  # lets romni-report flag runs of one table made by different code
+    if recipe is not None:
+        doc["recipe"] = recipe
     if lineage is not None:
         doc["lineage"] = lineage
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -116,10 +175,41 @@ def save_run_config(cfg: DictConfig, run_dir: Path, lineage: dict[str, Any] | No
 
 
 def build_trainer(cfg: DictConfig, extra_callbacks: list[Any] | None = None) -> L.Trainer:
+    """The trainer of ``cfg.trainer`` with the run's loggers, callbacks and plugins: atomic checkpoint writes, the
+    precision plugin of a mixed ``trainer.precision`` (:mod:`romnistereo.training.precision`) and, in a SLURM
+    batch task, Lightning's ``SLURMEnvironment`` with ``cluster.auto_requeue`` / ``cluster.requeue_signal``: on
+    that signal it saves ``hpc_ckpt_<n>.ckpt`` into the run folder and requeues the job."""
     loggers = [instantiate(v) for v in (cfg.get("logger") or {}).values() if v is not None]
     callbacks = [instantiate(v) for v in (cfg.get("callbacks") or {}).values() if v is not None]
     callbacks += list(extra_callbacks or [])
-    return instantiate(cfg.trainer, logger=loggers or False, callbacks=callbacks, plugins=[AtomicCheckpointIO()])
+    plugins: list[Any] = [AtomicCheckpointIO()]
+    overrides: dict[str, Any] = {}
+    mixed = precision_plugin(str(cfg.trainer.get("precision", "32-true")), str(cfg.trainer.get("accelerator", "cpu")))
+    if mixed is not None:
+        plugins.append(mixed)
+        overrides["precision"] = None  # the plugin carries it (Lightning takes one or the other)
+    if slurm_job_tag() is not None:
+        cluster = cfg.get("cluster") or {}
+        requeue = str(cluster.get("requeue_signal", "SIGUSR1"))
+        if requeue not in signal.Signals.__members__:
+            raise TrainConfigError(f"cluster.requeue_signal={requeue}: expected a signal name such as SIGUSR1")
+        plugins.append(SLURMEnvironment(auto_requeue=bool(cluster.get("auto_requeue", True)),
+                                        requeue_signal=signal.Signals[requeue]))
+    return instantiate(cfg.trainer, logger=loggers or False, callbacks=callbacks, plugins=plugins, **overrides)
+
+
+def _resume_checkpoint(cfg: DictConfig, run_dir: Path) -> Path | None:
+    """What this run resumes from: ``resume=`` (its newest checkpoint), or, for a SLURM job that was restarted or
+    whose own folder holds checkpoints already, the newest checkpoint of that folder; None for a fresh start."""
+    if cfg.get("resume"):
+        return newest_checkpoint(cfg.resume)
+    tag = slurm_job_tag()
+    if tag is None or not (slurm_restart_count() > 0 or run_dir.name == tag):
+        return None
+    try:
+        return newest_checkpoint(run_dir)
+    except RunFolderError:
+        return None  # requeued before its first save: a fresh start in the same folder
 
 
 def run(cfg: DictConfig) -> Path:
@@ -138,9 +228,13 @@ def run(cfg: DictConfig) -> Path:
 
 def _run(cfg: DictConfig) -> Path:
     check_multirun_strategy(cfg)
+    validate_config(cfg)
     run_dir = Path(cfg.paths.run_dir)
-    resume_ckpt = resolve_checkpoint(cfg.resume) if cfg.get("resume") else None
+    resume_ckpt = _resume_checkpoint(cfg, run_dir)
     _guard_run_dir(run_dir, resume_ckpt is not None, bool(cfg.get("overwrite")))
+    if cfg.get("init_from") and resume_ckpt is None:
+        # Before the data is loaded: a wrong path fails in a second, not after minutes of rendering.
+        resolve_checkpoint(resolve_init_source(cfg.init_from, cfg.paths.runs_dir))
     L.seed_everything(cfg.seed, workers=True)
 
     datamodule = instantiate(cfg.data)
@@ -154,7 +248,7 @@ def _run(cfg: DictConfig) -> Path:
         lineage = (yaml.safe_load((run_dir / RUN_CONFIG).read_text()) or {}).get("lineage")
     trainer = build_trainer(cfg)
     if trainer.is_global_zero:
-        save_run_config(cfg, run_dir, lineage)
+        save_run_config(cfg, run_dir, lineage, recipe_record(cfg, datamodule, _hydra_choice("experiment")))
         if lineage is not None:
             for logger in trainer.loggers:
                 logger.log_hyperparams({"lineage/parent_checkpoint": lineage["parent_checkpoint"],
@@ -182,10 +276,22 @@ def _run(cfg: DictConfig) -> Path:
     return run_dir
 
 
+def _check_resume_argument(argv: list[str]) -> None:
+    """Fail on a ``resume=`` with nothing to resume before Hydra resolves the run folder from it (where the
+    error would surface as Hydra's traceback)."""
+    for arg in argv:
+        if arg.startswith("resume=") and arg.split("=", 1)[1] not in ("", "null", "None"):
+            value = arg.split("=", 1)[1]
+            if "," not in value:  # a sweep over several values: each job checks its own
+                newest_checkpoint(value)
+
+
 def main() -> None:
     """Console entry point (``romni-train``)."""
     register_resolvers()
-    hydra.main(version_base="1.3", config_path=config_path(), config_name="train")(run)()
+    task = report_errors("romni-train")(run)
+    report_errors("romni-train")(_check_resume_argument)(sys.argv[1:])
+    hydra.main(version_base="1.3", config_path=config_path(), config_name="train")(task)()
 
 
 if __name__ == "__main__":

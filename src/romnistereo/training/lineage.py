@@ -40,6 +40,41 @@ def resolve_checkpoint(path: str | os.PathLike, prefer: tuple[str, ...] = ("last
     raise RunFolderError(f"{p}: no such run folder or checkpoint file")
 
 
+def checkpoint_step(path: Path) -> int:
+    """The ``global_step`` a Lightning checkpoint was saved at (-1 for a file without one, e.g. an official .pth)."""
+    try:
+        # mmap: only the few bytes of the step are read, not the weights and optimizer state.
+        ckpt = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
+    except Exception:  # noqa: BLE001 - a half-written or foreign file never wins
+        return -1
+    return int(ckpt.get("global_step", -1)) if isinstance(ckpt, dict) else -1
+
+
+def newest_checkpoint(path: str | os.PathLike) -> Path:
+    """The checkpoint a run resumes from: a checkpoint file as given, or the newest of a run folder.
+
+    Newest by the saved global step (then by modification time), among ``<run>/checkpoints/*.ckpt`` and the
+    ``hpc_ckpt_*.ckpt`` that Lightning's SLURM requeue writes into the run folder, so that ``last.ckpt``, the
+    step and epoch checkpoints and a requeue's save compete on what they hold, not on their names.
+
+    Raises:
+        RunFolderError: nothing usable there (never a silent fresh start).
+    """
+    p = Path(path).expanduser()
+    if p.is_file():
+        return p.resolve()
+    if not p.is_dir():
+        raise RunFolderError(f"{p}: no such run folder or checkpoint file; resume=<run folder or .ckpt>")
+    candidates = [*p.glob("checkpoints/*.ckpt"), *p.glob("hpc_ckpt_*.ckpt"), *p.glob("*.ckpt")]
+    ranked = [(checkpoint_step(c), c.stat().st_mtime, c) for c in dict.fromkeys(candidates)]
+    ranked = [r for r in ranked if r[0] >= 0]
+    if not ranked:
+        raise RunFolderError(f"{p}: no checkpoint found (looked for checkpoints/*.ckpt and hpc_ckpt_*.ckpt); "
+                             "nothing to resume from. Start a new run without resume=, or pass the run folder "
+                             "of a run that saved a checkpoint")
+    return max(ranked, key=lambda r: (r[0], r[1]))[2].resolve()
+
+
 def run_dir_of(path: str | os.PathLike) -> Path:
     """The run folder of a run folder or of a checkpoint inside ``<run>/checkpoints/``."""
     p = Path(path).expanduser().resolve()

@@ -50,6 +50,13 @@ def constant_prediction(gt: Tensor, valid: Tensor) -> Tensor:
     return out
 
 
+def _warn_any_rank(message: str) -> None:
+    # The rank whose loss was non-finite warns, whichever it is (rank_zero_warn would stay silent on the others).
+    import warnings
+
+    warnings.warn(message, stacklevel=2)
+
+
 class NonFiniteLossError(FloatingPointError):
     """A training loss that is NaN or inf; the message names the step and the frames."""
 
@@ -191,12 +198,15 @@ class RomniStereoModule(L.LightningModule):
         preds = self._forward_grouped(batch["images"], self._datasets(batch), self.hparams.train_iters, False)
         gt, valid = batch["gt"][:, None], batch["valid"][:, None]
         loss = sequence_loss(preds, gt, valid, gamma=self.hparams.loss_gamma)
-        if not torch.isfinite(loss):
+        if not self._all_ranks_finite(loss):
             frames = [f"{d}/{int(f):05d}" for d, f in zip(self._datasets(batch), batch["frame"])]
-            message = f"non-finite training loss {float(loss)} at global step {self.global_step} on frames {frames}"
+            value = f"{float(loss)}" if not torch.isfinite(loss) else "on another rank"
+            message = f"non-finite training loss {value} at global step {self.global_step} on frames {frames}"
             if self.hparams.nonfinite_loss == "raise":
                 raise NonFiniteLossError(message + "; set module.nonfinite_loss=skip to skip such steps")
-            rank_zero_warn(f"skipping the update: {message}")
+            if not torch.isfinite(loss):
+                warn = rank_zero_warn if self._world_size() == 1 else _warn_any_rank
+                warn(f"skipping the update on every rank: {message}")
             return None
         bs = batch["images"].shape[0]
         self.log("train/loss", loss, prog_bar=True, batch_size=bs)
@@ -204,6 +214,18 @@ class RomniStereoModule(L.LightningModule):
             err = ((preds[-1] - gt).abs() * valid).sum() / valid.sum().clamp(min=1) / self.num_invdepth * 100
         self.log("train/MAE", err, batch_size=bs)
         return loss
+
+    def _all_ranks_finite(self, loss: Tensor) -> bool:
+        """Whether the loss is finite on every rank. Under DDP the ranks decide together (Lightning's
+        ``reduce_boolean_decision``, one all-reduce): a rank that skipped alone would leave the others waiting in
+        the gradient all-reduce until the process-group timeout."""
+        finite = bool(torch.isfinite(loss.detach()).item())
+        if self._world_size() > 1:
+            return bool(self.trainer.strategy.reduce_boolean_decision(finite, all=True))
+        return finite
+
+    def _world_size(self) -> int:
+        return self.trainer.world_size if self._trainer is not None else 1
 
     def _eval_step(self, batch: Mapping[str, Any], names: list[str], store: nn.ModuleDict, prefix: str,
                    dataloader_idx: int) -> Tensor:

@@ -1,0 +1,58 @@
+"""The recipe record of a run's config.yaml: paper or not, and each deviation by name."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import yaml
+from hydra import compose, initialize_config_dir
+
+from romnistereo.apps import train as train_app
+from romnistereo.training.recipe import recipe_record
+
+from conftest import CONF, TINY_N, compose_tiny_train
+
+
+class _DataModule:
+    def __init__(self, deviations: list[str]) -> None:
+        self.deviations = deviations
+
+    def recipe_deviations(self) -> list[str]:
+        return self.deviations
+
+
+def _cfg(*overrides: str):  # noqa: ANN202 - a DictConfig
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        return compose("train", overrides=[f"data.num_invdepth={TINY_N}", *overrides])
+
+
+def test_paper_experiments_follow_the_recipe_when_the_data_does() -> None:
+    record = recipe_record(_cfg("experiment=pretrain"), _DataModule([]), "pretrain")
+    assert record == {"paper": True, "experiment": "pretrain", "paper_experiment": True, "deviations": [],
+                      "epochs": {"run": 30, "paper": 30}}
+    finetune = recipe_record(_cfg("experiment=finetune"), _DataModule([]), "finetune")
+    assert finetune["paper"] and finetune["epochs"] == {"run": 15, "paper": 15, "official_readme": 16}
+
+
+def test_each_deviation_is_named() -> None:
+    cfg = _cfg("experiment=finetune", "trainer.max_epochs=16", "precision=fp32", "module.train_iters=8")
+    record = recipe_record(cfg, _DataModule(["validation frames", "grids"]), "finetune")
+    assert record["paper"] is False
+    assert record["deviations"] == ["validation frames", "grids", "epochs", "iterations", "precision"]
+    assert record["epochs"]["run"] == 16
+    # A datamodule that says nothing about the recipe counts as other data.
+    assert recipe_record(_cfg("experiment=pretrain"), object(), "pretrain")["deviations"] == ["data"]
+
+
+def test_the_main_job_is_no_paper_run() -> None:
+    record = recipe_record(_cfg(), _DataModule(["data"]), "main")
+    assert record["paper"] is False and record["paper_experiment"] is False
+    assert record["deviations"] == ["experiment", "data", "epochs", "iterations", "precision"]
+
+
+def test_every_run_records_it(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
+    cfg = compose_tiny_train(tiny_dataset().parent, tmp_path / "run", "trainer.max_steps=1", "test=false")
+    run_dir = train_app.run(cfg)
+    recipe = yaml.safe_load((run_dir / "config.yaml").read_text())["recipe"]
+    assert recipe["paper"] is False and "data" in recipe["deviations"] and "epochs" in recipe["deviations"]
