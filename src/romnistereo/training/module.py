@@ -57,6 +57,10 @@ def _warn_any_rank(message: str) -> None:
     warnings.warn(message, stacklevel=2)
 
 
+class _SkipUpdate(Exception):
+    """Raised between a step's backward pass and its update to drop that update (see ``training_step``)."""
+
+
 class NonFiniteLossError(FloatingPointError):
     """A training loss that is NaN or inf; the message names the step and the frames."""
 
@@ -204,10 +208,15 @@ class RomniStereoModule(L.LightningModule):
             message = f"non-finite training loss {value} at global step {self.global_step} on frames {frames}"
             if self.hparams.nonfinite_loss == "raise":
                 raise NonFiniteLossError(message + "; set module.nonfinite_loss=skip to skip such steps")
+            if self._world_size() == 1:
+                rank_zero_warn(f"skipping the update: {message}")
+                return None
             if not torch.isfinite(loss):
-                warn = rank_zero_warn if self._world_size() == 1 else _warn_any_rank
-                warn(f"skipping the update on every rank: {message}")
-            return None
+                _warn_any_rank(f"skipping the update on every rank: {message}")
+            # Lightning refuses a None step under DDP: every rank back-propagates an exact zero (so the gradient
+            # all-reduce completes) and on_before_optimizer_step drops the update on every rank.
+            self._skip_update = True
+            return sum((p.sum() for p in self.parameters() if p.requires_grad), torch.zeros((), device=self.device)) * 0.0
         bs = batch["images"].shape[0]
         self.log("train/loss", loss, prog_bar=True, batch_size=bs)
         with torch.no_grad():
@@ -223,6 +232,17 @@ class RomniStereoModule(L.LightningModule):
         if self._world_size() > 1:
             return bool(self.trainer.strategy.reduce_boolean_decision(finite, all=True))
         return finite
+
+    def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
+        if getattr(self, "_skip_update", False):
+            self._skip_update = False
+            raise _SkipUpdate
+
+    def optimizer_step(self, *args: Any, **kwargs: Any) -> None:
+        try:
+            super().optimizer_step(*args, **kwargs)
+        except _SkipUpdate:
+            pass  # raised after the backward pass and before the update: the parameters stay as they were
 
     def _world_size(self) -> int:
         return self.trainer.world_size if self._trainer is not None else 1

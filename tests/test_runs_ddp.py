@@ -1,0 +1,78 @@
+"""DDP that does not hang: non-finite-loss skipping decided by all ranks, freeze_bn freezing SyncBatchNorm."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import lightning as L
+import pytest
+import torch
+from torch import nn
+
+TESTS = Path(__file__).resolve().parent
+
+
+class NaNOnRank(L.Callback):
+    """Make one rank's batch NaN at one batch index, so that only that rank's loss is non-finite."""
+
+    def __init__(self, rank: int = 1, batch_idx: int = 1) -> None:
+        self.rank = rank
+        self.batch_idx = batch_idx
+
+    def on_train_batch_start(self, trainer: L.Trainer, pl_module: L.LightningModule, batch: dict,
+                             batch_idx: int) -> None:
+        if trainer.global_rank == self.rank and batch_idx == self.batch_idx:
+            batch["images"][:] = float("nan")
+
+
+def test_one_rank_nonfinite_skips_on_every_rank(tiny_dataset: Callable[..., Path],
+                                                                    tmp_path: Path) -> None:
+    from conftest import TINY_EQUI, TINY_N
+
+    exe = shutil.which("romni-train") or str(Path(sys.executable).parent / "romni-train")
+    if not Path(exe).exists():
+        pytest.fail("the romni-train console script is not installed (pip install -e .)")
+    root = tiny_dataset(frames=12, test=2).parent  # 10 train frames: 8 train + 2 val -> 4 steps per rank
+    run_dir = tmp_path / "ddp_run"
+    cmd = [
+        exe, "trainer=ddp_cpu", "trainer.devices=2", "data=omnithings", f"paths.data_root={root}",
+        "data.train_sets=[tiny]", "data.test_sets=[tiny]", f"data.equirect_size=[{TINY_EQUI[0]},{TINY_EQUI[1]}]",
+        f"data.num_invdepth={TINY_N}", "data.num_workers=0", "data.augment=false", "data.val_fraction=0.2",
+        "model.iters=2", "trainer.max_epochs=1", "trainer.max_time=null", "logger=csv", "callbacks=minimal",
+        "module.nonfinite_loss=skip", "test=false", "trainer.enable_model_summary=false",
+        "+callbacks.nan._target_=test_runs_ddp.NaNOnRank", f"hydra.run.dir={run_dir}",
+    ]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(TESTS), os.environ.get("PYTHONPATH", "")]))}
+    # Without the joint decision rank 0 would wait in the gradient all-reduce for the 10-minute timeout.
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out[-4000:]
+    assert "skipping the update on every rank: non-finite training loss nan" in out
+    ckpt = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert ckpt["global_step"] == 4  # 4 batches per rank: the skipped one counts as a step without an update
+    # One update was dropped: AdamW's per-parameter step count is the 3 updates made.
+    assert {int(s["step"]) for s in ckpt["optimizer_states"][0]["state"].values()} == {3}
+
+
+def test_freeze_bn_freezes_sync_batchnorm() -> None:
+    from hydra import compose, initialize_config_dir
+
+    from romnistereo.training.module import RomniStereoModule
+
+    from conftest import CONF, TINY_N
+
+    with initialize_config_dir(str(CONF), version_base="1.3"):
+        cfg = compose("train", overrides=[f"data.num_invdepth={TINY_N}", "model.iters=2"])
+    module = nn.SyncBatchNorm.convert_sync_batchnorm(RomniStereoModule(net=cfg.model, freeze_bn=True))
+    sync = [m for m in module.modules() if isinstance(m, nn.SyncBatchNorm)]
+    assert sync and not [m for m in module.modules() if isinstance(m, nn.BatchNorm2d)]
+    module.train()
+    # What Lightning calls at every training epoch's start; under trainer.sync_batchnorm (conf/trainer/ddp.yaml)
+    # the module's BatchNorms are SyncBatchNorm by then (DDP refuses SyncBatchNorm on the CPU, so no run here).
+    module.on_train_epoch_start()
+    assert not any(m.training for m in sync)
