@@ -5,6 +5,7 @@ defaults:
   - submitit_slurm
 
 # Set trainer.devices to the node's GPU count: -1 or "auto" cannot size a SLURM allocation (sbatch refuses it).
+# Resolved once per submission from the command line: a sweep over trainer.devices needs one submission per value.
 tasks_per_node: ${trainer.devices}
 nodes: ${oc.select:trainer.num_nodes,1}
 # One GPU per task; a CPU-only job sets hydra.launcher.gpus_per_node=null.
@@ -19,5 +20,5 @@ signal_delay_s: 300
 additional_parameters:
   signal: USR1@${hydra.launcher.signal_delay_s}
   requeue: true        # let `scontrol requeue` (Lightning's auto-requeue) put the job back in the queue
-# Lightning requeues the job itself; submitit's own resubmission would start a second copy.
+# Lightning requeues the job itself (submitit's own requeue answers USR2, which SLURM no longer sends).
 max_num_timeout: 0
