@@ -52,7 +52,10 @@ def test_the_main_job_is_no_paper_run() -> None:
 
 
 def test_every_run_records_it(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
-    cfg = compose_tiny_train(tiny_dataset().parent, tmp_path / "run", "trainer.max_steps=1", "test=false")
+    cfg = compose_tiny_train(tiny_dataset().parent, tmp_path / "run", "trainer.max_steps=1", "test=false",
+                             "callbacks.last_checkpoint.every_n_train_steps=50")
     run_dir = train_app.run(cfg)
+    # Both checkpoint callbacks refresh the one last.ckpt (no last-v1.ckpt beside it).
+    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == ["epoch000.ckpt", "last.ckpt"]
     recipe = yaml.safe_load((run_dir / "config.yaml").read_text())["recipe"]
     assert recipe["paper"] is False and "data" in recipe["deviations"] and "epochs" in recipe["deviations"]

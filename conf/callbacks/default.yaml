@@ -8,6 +8,7 @@ model_checkpoint:
   every_n_epochs: 1
   save_last: true
   save_on_train_epoch_end: true
+  enable_version_counter: false   # both callbacks refresh the one last.ckpt (never last-v1.ckpt)
 # last.ckpt refreshed every checkpoint_every_n_steps training steps (conf/train.yaml), written atomically.
 last_checkpoint:
   _target_: lightning.pytorch.callbacks.ModelCheckpoint
@@ -17,6 +18,7 @@ last_checkpoint:
   save_top_k: 0
   every_n_train_steps: ${checkpoint_every_n_steps}
   save_last: true
+  enable_version_counter: false
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step

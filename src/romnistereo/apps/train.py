@@ -18,6 +18,7 @@ from typing import Any
 
 import hydra
 import lightning as L
+import torch
 import yaml
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
@@ -84,8 +85,6 @@ def validate_config(cfg: DictConfig) -> None:
     if backend not in BACKENDS:
         raise TrainConfigError(f"model.backend={backend}: expected one of {', '.join(BACKENDS)}")
     accelerator = str(cfg.trainer.get("accelerator", "auto"))
-    import torch
-
     if accelerator in ("gpu", "cuda") and not torch.cuda.is_available():
         experiment, trainer = _hydra_choice("experiment"), _hydra_choice("trainer")
         chosen = f"experiment={experiment} chose trainer={trainer}" if trainer else f"trainer.accelerator={accelerator}"
