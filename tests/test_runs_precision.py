@@ -39,11 +39,11 @@ def test_one_key_sets_trainer_and_model(name: str, trainer: str, model: str, mix
     assert (cfg.trainer.precision, cfg.model.precision, cfg.model.mixed_precision) == (trainer, model, mixed)
 
 
-def test_the_paper_experiments_run_the_official_mixed_precision() -> None:
+def test_the_official_mixed_precision_is_one_switch() -> None:
     for experiment in ("pretrain", "finetune"):
-        cfg = _cfg(f"experiment={experiment}")
+        cfg = _cfg(f"experiment={experiment}", "precision=fp16-mixed")
         apply_precision(cfg, cuda_available=True)
-        assert (cfg.precision, cfg.trainer.precision, cfg.model.mixed_precision) == ("fp16-mixed", "16-mixed", True)
+        assert (cfg.trainer.precision, cfg.model.mixed_precision, cfg.model.precision) == ("16-mixed", True, "fp32")
 
 
 def test_combinations_that_cannot_work_are_refused_by_key() -> None:

@@ -28,21 +28,22 @@ def _cfg(*overrides: str):  # noqa: ANN202 - a DictConfig
 
 
 def test_paper_experiments_follow_the_recipe_when_the_data_does() -> None:
-    record = recipe_record(_cfg("experiment=pretrain"), _DataModule([]), "pretrain")
+    record = recipe_record(_cfg("experiment=pretrain", "precision=fp16-mixed"), _DataModule([]), "pretrain")
     assert record == {"paper": True, "experiment": "pretrain", "paper_experiment": True, "deviations": [],
                       "epochs": {"run": 30, "paper": 30}}
-    finetune = recipe_record(_cfg("experiment=finetune"), _DataModule([]), "finetune")
+    finetune = recipe_record(_cfg("experiment=finetune", "precision=fp16-mixed"), _DataModule([]), "finetune")
     assert finetune["paper"] and finetune["epochs"] == {"run": 15, "paper": 15, "official_readme": 16}
 
 
 def test_each_deviation_is_named() -> None:
-    cfg = _cfg("experiment=finetune", "trainer.max_epochs=16", "precision=fp32", "module.train_iters=8")
+    cfg = _cfg("experiment=finetune", "trainer.max_epochs=16", "module.train_iters=8")  # and fp32, the default
     record = recipe_record(cfg, _DataModule(["validation frames", "grids"]), "finetune")
     assert record["paper"] is False
     assert record["deviations"] == ["validation frames", "grids", "epochs", "iterations", "precision"]
     assert record["epochs"]["run"] == 16
     # A datamodule that says nothing about the recipe counts as other data.
-    assert recipe_record(_cfg("experiment=pretrain"), object(), "pretrain")["deviations"] == ["data"]
+    assert recipe_record(_cfg("experiment=pretrain", "precision=fp16-mixed"), object(), "pretrain")["deviations"] \
+        == ["data"]
 
 
 def test_the_main_job_is_no_paper_run() -> None:

@@ -7,7 +7,5 @@ defaults:
 task_name: finetune
 stage: finetune
 init_from: latest:pretrain
-# The official training's fp16 autocast with a gradient scaler (CUDA); precision=fp32 for full precision.
-precision: fp16-mixed
 trainer:
   max_epochs: 15

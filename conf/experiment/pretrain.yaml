@@ -5,7 +5,5 @@ defaults:
   - override /trainer: gpu
 task_name: pretrain
 stage: pretrain
-# The official training's fp16 autocast with a gradient scaler (CUDA); precision=fp32 for full precision.
-precision: fp16-mixed
 trainer:
   max_epochs: 30
