@@ -66,6 +66,8 @@ def test_gpu_experiment_without_gpu_says_what_to_override(monkeypatch: pytest.Mo
     status, out = _main(monkeypatch, capsys, "experiment=pretrain")
     assert status == 2 and "Traceback" not in out
     assert "experiment=pretrain chose trainer=gpu" in out and "override trainer=cpu" in out
+    status, out = _main(monkeypatch, capsys, "trainer=gpu")
+    assert status == 2 and "romni-train: error: trainer=gpu, but this machine has no CUDA GPU" in out
 
 
 def test_missing_data_root_and_dataset_without_config(monkeypatch: pytest.MonkeyPatch,

@@ -67,6 +67,13 @@ def _hydra_choice(group: str) -> str | None:
         return None
 
 
+def _task_overrides() -> list[str]:
+    try:
+        return list(HydraConfig.get().overrides.task)
+    except ValueError:
+        return []
+
+
 def validate_config(cfg: DictConfig) -> None:
     """Refuse, by key, settings that would fail later with a traceback; set the precision keys (``precision``).
 
@@ -87,7 +94,10 @@ def validate_config(cfg: DictConfig) -> None:
     accelerator = str(cfg.trainer.get("accelerator", "auto"))
     if accelerator in ("gpu", "cuda") and not torch.cuda.is_available():
         experiment, trainer = _hydra_choice("experiment"), _hydra_choice("trainer")
-        chosen = f"experiment={experiment} chose trainer={trainer}" if trainer else f"trainer.accelerator={accelerator}"
+        chosen = f"trainer.accelerator={accelerator}"
+        if trainer:
+            by_user = any(o.split("=", 1)[0].lstrip("+~") == "trainer" for o in _task_overrides())
+            chosen = f"trainer={trainer}" if by_user else f"experiment={experiment} chose trainer={trainer}"
         raise TrainConfigError(f"{chosen}, but this machine has no CUDA GPU (torch.cuda.is_available() is False); "
                                "override trainer=cpu to run it on the CPU")
     apply_precision(cfg)
