@@ -84,6 +84,21 @@ def test_slurm_launcher_sizes_the_job_from_the_trainer(tmp_path: Path, monkeypat
 
 
 @needs_submitit
+@pytest.mark.parametrize("devices", ["-1", "auto"])
+def test_slurm_launcher_refuses_devices_it_cannot_size(tmp_path: Path, devices: str) -> None:
+    proc = _romni_train("-m", "hydra/launcher=slurm", "trainer=ddp", f"trainer.devices={devices}",
+                        f"paths.runs_dir={tmp_path / 'runs'}", cwd=tmp_path)
+    proc_short = subprocess.run(proc.args, cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                                env={k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"})
+    assert proc.returncode != 0 and proc_short.returncode != 0
+    assert "Traceback" not in proc_short.stderr
+    assert (f"hydra/launcher=slurm needs trainer.devices as a GPU count per node (one SLURM task each), got "
+            f"{int(devices) if devices != 'auto' else repr(devices)}") in proc_short.stderr
+    assert "set trainer.devices=<GPUs per node>" in proc_short.stderr
+    assert not (tmp_path / "runs").exists()  # nothing was submitted
+
+
+@needs_submitit
 def test_slurm_launcher_keys_are_overridable(tmp_path: Path) -> None:
     doc = _resolved(tmp_path, "trainer=ddp", "trainer.devices=2", "trainer.num_nodes=3",
                     "hydra.launcher.cpus_per_task=4", "hydra.launcher.mem_gb=32", "hydra.launcher.timeout_min=90",

@@ -75,7 +75,8 @@ def test_slurm_requeue_continues_in_its_own_folder(tiny_dataset: Callable[..., P
     output = proc.communicate(timeout=60)[0]
     assert proc.returncode == -signal.SIGKILL, output[-3000:]  # the stub scontrol killed it, as SLURM would
     assert (tmp_path / "requeued.txt").read_text().split() == ["requeue", JOB_ID]
-    saved_at = torch.load(run_dir / "hpc_ckpt_1.ckpt", map_location="cpu", weights_only=False)["global_step"]
+    saved_at = torch.load(run_dir / "checkpoints" / "requeue.ckpt", map_location="cpu",
+                          weights_only=False)["global_step"]
     assert torch.load(last, map_location="cpu", weights_only=False)["global_step"] < saved_at < 24
     first_part = _logged_steps(run_dir / "csv" / "metrics.csv")
 
@@ -88,9 +89,8 @@ def test_slurm_requeue_continues_in_its_own_folder(tiny_dataset: Callable[..., P
     second_part = _logged_steps(run_dir / "csv" / "requeue_1" / "metrics.csv")
     # Steps 0 .. saved_at - 1 are in the requeue's save; the requeued job trained exactly the rest, once each.
     assert second_part == list(range(saved_at, 24))
-    # The first part's log: every step up to the save (the row of a step in flight when the signal came may be
-    # missing from the log, its update is in the save).
-    assert first_part == list(range(len(first_part))) and saved_at - 1 <= len(first_part) <= saved_at
+    # The first part logged every step up to the save (saved at a batch end: its log row is written too).
+    assert first_part == list(range(saved_at))
     assert (run_dir / "metrics.json").is_file()
 
 

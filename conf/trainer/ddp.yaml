@@ -1,5 +1,5 @@
 # Multi-GPU / multi-node data parallel. Multi-node: set num_nodes and launch one process per node
-# (torchrun, SLURM srun, or the submitit launcher: hydra/launcher=submitit_slurm, see README).
+# (torchrun, SLURM srun, or the submitit launcher: hydra/launcher=slurm, see README).
 defaults:
   - default
 accelerator: gpu

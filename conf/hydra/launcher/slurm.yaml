@@ -4,9 +4,9 @@
 defaults:
   - submitit_slurm
 
-# Set trainer.devices to the node's GPU count: -1 or "auto" cannot size a SLURM allocation (sbatch refuses it).
+# trainer.devices must be the node's GPU count: -1 or "auto" cannot size a SLURM allocation (refused, naming the key).
 # Resolved once per submission from the command line: a sweep over trainer.devices needs one submission per value.
-tasks_per_node: ${trainer.devices}
+tasks_per_node: ${romni_slurm_tasks:${trainer.devices}}
 nodes: ${oc.select:trainer.num_nodes,1}
 # One GPU per task; a CPU-only job sets hydra.launcher.gpus_per_node=null.
 gpus_per_node: ${.tasks_per_node}
@@ -14,11 +14,12 @@ gpus_per_node: ${.tasks_per_node}
 cpus_per_task: 8
 mem_gb: 64             # per node
 timeout_min: 1440      # the job's time limit
-# Lightning's SLURM environment saves a checkpoint and requeues the job on SIGUSR1, which SLURM sends this many
-# seconds before the time limit (submitit's own signal, USR2, is replaced: Lightning does not listen to it).
+# On SIGUSR1, which SLURM sends this many seconds before the time limit, the run saves checkpoints/requeue.ckpt at
+# the end of the batch in progress and requeues the job (cluster.* in conf/train.yaml; submitit's own signal, USR2,
+# is replaced: nothing listens to it).
 signal_delay_s: 300
 additional_parameters:
   signal: USR1@${hydra.launcher.signal_delay_s}
-  requeue: true        # let `scontrol requeue` (Lightning's auto-requeue) put the job back in the queue
-# Lightning requeues the job itself (submitit's own requeue answers USR2, which SLURM no longer sends).
+  requeue: true        # let `scontrol requeue` put the job back in the queue
+# The run requeues the job itself (submitit's own requeue answers USR2, which SLURM no longer sends).
 max_num_timeout: 0

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
+import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -151,3 +153,48 @@ class VisualizationCallback(L.Callback):
                 self._emit(trainer)
         finally:
             self._pending.clear()
+
+
+class RequeueOnSignal(L.Callback):
+    """Preemption under SLURM: on ``signum`` (``sbatch --signal=USR1@<s>``) save ``checkpoints/requeue.ckpt`` at the
+    end of the batch in progress, requeue the job (``scontrol requeue <job id>``, rank zero) and stop.
+
+    Lightning's own SLURM handler saves inside the signal handler, at whatever point of a step the signal lands
+    (between the update and the step counters, for instance), so a resume could repeat or skip that step; at a
+    batch end the update, the counters and the loader's position agree. Under DDP the ranks decide together at
+    every batch end (one all-reduce of a flag), so that all of them save the same step.
+    """
+
+    def __init__(self, signum: signal.Signals = signal.SIGUSR1) -> None:
+        super().__init__()
+        self.signum = signum
+        self._received = False
+        self._previous: Any = None
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        self._received = True
+
+    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        if stage == "fit":
+            self._previous = signal.signal(self.signum, self._handler)
+
+    def teardown(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        if stage == "fit" and self._previous is not None:
+            signal.signal(self.signum, self._previous)
+            self._previous = None
+
+    def on_train_batch_end(self, trainer: L.Trainer, *_: Any) -> None:
+        if not trainer.strategy.reduce_boolean_decision(self._received, all=False):
+            return
+        self._received = False
+        log.info("received %s: saving checkpoints/requeue.ckpt and requeueing the job", self.signum.name)
+        trainer.save_checkpoint(Path(trainer.default_root_dir) / "checkpoints" / "requeue.ckpt")
+        if trainer.is_global_zero:
+            array = os.environ.get("SLURM_ARRAY_JOB_ID")
+            job = f"{array}_{os.environ['SLURM_ARRAY_TASK_ID']}" if array else os.environ.get("SLURM_JOB_ID", "")
+            if job:
+                result = subprocess.call(["scontrol", "requeue", job])
+                if result != 0:
+                    log.warning("scontrol requeue %s failed (exit status %d); resume with resume=%s", job, result,
+                                trainer.default_root_dir)
+        trainer.should_stop = True
