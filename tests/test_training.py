@@ -204,3 +204,27 @@ def test_resume_keeps_the_first_logs(tiny_dataset: Callable[..., Path], tmp_path
     train_app.run(compose_train(root, tmp_path / "run", f"resume={tmp_path / 'run'}", "trainer.log_every_n_steps=1"))
     assert (tmp_path / "run" / "csv" / "metrics.csv").read_text() == first
     assert list((tmp_path / "run" / "csv").glob("resume_*/metrics.csv"))
+
+
+def test_training_step_sweeps_with_the_batchs_grids(tiny_dataset: Callable[..., Path],
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """``data.shared_grids: first``: a tiny2 training frame, whose sample names tiny's grids, is swept with them."""
+    root = tiny_dataset("tiny", frames=6, test=2).parent
+    tiny_dataset("tiny2", frames=6, test=2, seed=1)
+    dm = OmniMVSDataModule(root, ["tiny", "tiny2"], ["tiny2"], equirect_size=TINY_EQUI, num_invdepth=TINY_N,
+                           augment=False, num_workers=0, batch_size=1, shared_grids="first", val_fraction=0.0)
+    dm.setup("fit")
+    module = tiny_module()
+    grids = dm.sweep_grids()
+    module.set_sweep_grids({"tiny": grids["tiny"], "tiny2": grids["tiny2"].clone()})
+    used: list[str] = []
+    forward = module.net.forward
+
+    def recording(images: torch.Tensor, g: torch.Tensor, **kwargs: object) -> object:
+        used.append(next(name for name in ("tiny", "tiny2") if module.grids_for(name) is g))
+        return forward(images, g, **kwargs)
+
+    monkeypatch.setattr(module.net, "forward", recording)
+    batch = next(b for b in dm.train_dataloader() if b["dataset"][0] == "tiny2")
+    module.training_step(batch, 0)
+    assert used == ["tiny"]

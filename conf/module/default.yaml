@@ -3,6 +3,7 @@ lr: 5.0e-4
 weight_decay: 1.0e-5
 eps: 1.0e-8
 pct_start: 0.01          # one-cycle warm-up fraction, linear anneal, no momentum cycling
+schedule_steps: null     # one-cycle length in steps; null = the run's length (the paper's schedule)
 loss_gamma: 0.9
 train_iters: ${model.iters}
 eval_iters: ${model.iters}

@@ -28,6 +28,7 @@ from torch import nn
 from romnistereo.accel import BACKENDS, accelerate
 from romnistereo.apps.common import RunFolderError, resolve_checkpoint
 from romnistereo.data.io import DataFileError
+from romnistereo.data.loading import default_num_workers
 from romnistereo.data.omnimvs import OmniMVSOptions
 from romnistereo.geometry import ConfigError, SweepSpec, load_rig
 from romnistereo.model.official import (
@@ -289,8 +290,9 @@ def guard_outputs(paths: Iterable[Path], overwrite: bool) -> None:
 
 
 def num_loader_workers(value: int | None) -> int:
-    """DataLoader processes: the value given, else ``min(4, CPUs - 1)`` (0 on one core)."""
-    return min(4, (os.cpu_count() or 1) - 1) if value is None else max(0, int(value))
+    """DataLoader processes: the value given, else :func:`~romnistereo.data.loading.default_num_workers` (the CPUs
+    this process may use, ``SLURM_CPUS_PER_TASK`` under SLURM)."""
+    return default_num_workers() if value is None else max(0, int(value))
 
 
 def report_errors(prog: str) -> Callable[[Callable[..., T]], Callable[..., T]]:

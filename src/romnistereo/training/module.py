@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import platform
 import time
@@ -18,6 +19,8 @@ from romnistereo.accel import accelerate
 from romnistereo.metrics import OmniMVSMetrics
 from romnistereo.model.loss import sequence_loss
 from romnistereo.training.network import build_network
+
+log = logging.getLogger(__name__)
 
 METRIC_NAMES = (">1", ">3", ">5", "MAE", "RMS")
 
@@ -80,6 +83,8 @@ class RomniStereoModule(L.LightningModule):
             known (at the start of fitting, validating, testing or predicting) and listed in ``accelerations``.
         lr, weight_decay, eps: AdamW settings (paper: 5e-4, 1e-5, 1e-8).
         pct_start: one-cycle warm-up fraction (1 %, linear anneal, no momentum cycling, as the official code).
+        schedule_steps: the one-cycle's length in optimiser steps; None = the run's own length (the official
+            schedule). Longer than the run: the rate is still high when the run stops (short CPU budgets).
         loss_gamma: sequence-loss decay (0.9).
         train_iters, eval_iters: recurrent iterations in training and in validation/test/predict (12, 12).
         nonfinite_loss: 'raise' stops the run naming the step and frames; 'skip' drops that step's update.
@@ -95,6 +100,7 @@ class RomniStereoModule(L.LightningModule):
         weight_decay: float = 1e-5,
         eps: float = 1e-8,
         pct_start: float = 0.01,
+        schedule_steps: int | None = None,
         loss_gamma: float = 0.9,
         train_iters: int = 12,
         eval_iters: int = 12,
@@ -107,7 +113,7 @@ class RomniStereoModule(L.LightningModule):
             raise ValueError(f"nonfinite_loss must be 'raise' or 'skip', got {nonfinite_loss!r}")
         net_cfg = OmegaConf.to_container(net, resolve=True) if isinstance(net, DictConfig) else dict(net)
         self.save_hyperparameters({"net": net_cfg, "lr": lr, "weight_decay": weight_decay, "eps": eps,
-                                   "pct_start": pct_start, "loss_gamma": loss_gamma, "train_iters": train_iters,
+                                   "pct_start": pct_start, "schedule_steps": schedule_steps, "loss_gamma": loss_gamma, "train_iters": train_iters,
                                    "eval_iters": eval_iters, "nonfinite_loss": nonfinite_loss, "freeze_bn": freeze_bn,
                                    "data_spec": dict(data_spec or {})})
         self.net, self.backend = build_network(net_cfg)
@@ -142,6 +148,9 @@ class RomniStereoModule(L.LightningModule):
         if dm is None:
             return
         self.set_sweep_grids(dm.sweep_grids())
+        describe = getattr(dm, "val_description", None)
+        if stage == "fit" and describe is not None and self.trainer.is_global_zero:
+            log.info("%s", describe())
         self.val_names = list(dm.val_names)
         self.test_names = list(dm.test_names)
         for names, store in ((self.val_names, self.val_metrics), (self.test_names, self.test_metrics),
@@ -172,7 +181,8 @@ class RomniStereoModule(L.LightningModule):
             self.net.freeze_bn()
 
     def _forward_grouped(self, images: Tensor, datasets: list[str], iters: int, test_mode: bool) -> Any:
-        """Run the network, one call per calibration when a batch mixes datasets with different rigs."""
+        """Run the network, one call per sweep-grid set when a batch mixes datasets with different rigs.
+        ``datasets`` names each sample's grids (the batch's ``grids``)."""
         names = list(dict.fromkeys(datasets))
         if len(names) == 1:
             return self.net(images, self.grids_for(names[0]), iters=iters, test_mode=test_mode)
@@ -188,9 +198,14 @@ class RomniStereoModule(L.LightningModule):
         return [torch.cat([o[i] for o in outputs])[inverse] for i in range(len(outputs[0]))]
 
     @staticmethod
-    def _datasets(batch: Mapping[str, Any]) -> list[str]:
-        names = batch["dataset"]
+    def _datasets(batch: Mapping[str, Any], key: str = "dataset") -> list[str]:
+        names = batch[key] if key in batch else batch["dataset"]
         return [names] if isinstance(names, str) else list(names)
+
+    @classmethod
+    def _grids_names(cls, batch: Mapping[str, Any]) -> list[str]:
+        """Whose sweep grids sweep each sample: its ``grids`` (``data.shared_grids``), else its own dataset's."""
+        return cls._datasets(batch, "grids")
 
     # -- steps -------------------------------------------------------------------------------------------------
 
@@ -199,7 +214,7 @@ class RomniStereoModule(L.LightningModule):
         return self.net(images, grids, iters=iters or self.hparams.eval_iters, test_mode=True)
 
     def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> Tensor | None:
-        preds = self._forward_grouped(batch["images"], self._datasets(batch), self.hparams.train_iters, False)
+        preds = self._forward_grouped(batch["images"], self._grids_names(batch), self.hparams.train_iters, False)
         gt, valid = batch["gt"][:, None], batch["valid"][:, None]
         loss = sequence_loss(preds, gt, valid, gamma=self.hparams.loss_gamma)
         if not self._all_ranks_finite(loss):
@@ -253,7 +268,7 @@ class RomniStereoModule(L.LightningModule):
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         start = time.perf_counter()
-        pred = self._forward_grouped(batch["images"], self._datasets(batch), self.hparams.eval_iters, True)
+        pred = self._forward_grouped(batch["images"], self._grids_names(batch), self.hparams.eval_iters, True)
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         if prefix == "test":
@@ -303,10 +318,11 @@ class RomniStereoModule(L.LightningModule):
             "iters": int(self.hparams.eval_iters),
             "backend": self.backend,
             "accelerations": list(self.accelerations),
+            "threads": torch.get_num_threads(),
         }
 
     def predict_step(self, batch: Mapping[str, Any], batch_idx: int, dataloader_idx: int = 0) -> dict[str, Any]:
-        pred = self._forward_grouped(batch["images"], self._datasets(batch), self.hparams.eval_iters, True)
+        pred = self._forward_grouped(batch["images"], self._grids_names(batch), self.hparams.eval_iters, True)
         return {"index": pred[:, 0], "frame": batch["frame"], "dataset": batch["dataset"]}
 
     # -- optimisation ----------------------------------------------------------------------------------------
@@ -315,7 +331,8 @@ class RomniStereoModule(L.LightningModule):
         opt = torch.optim.AdamW(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay,
                                 eps=self.hparams.eps)
         # The official schedule runs 100 steps past the last one so the rate never reaches exactly 0.
-        total = int(self.trainer.estimated_stepping_batches) + 100
+        steps = self.hparams.get("schedule_steps")
+        total = int(steps if steps is not None else self.trainer.estimated_stepping_batches) + 100
         sched = torch.optim.lr_scheduler.OneCycleLR(opt, self.hparams.lr, total, pct_start=self.hparams.pct_start,
                                                     cycle_momentum=False, anneal_strategy="linear")
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
