@@ -27,13 +27,18 @@ precision: fp32
 # Refresh checkpoints/last.ckpt every this many training steps (and at every epoch end; 0: epoch ends only).
 # 500 steps of the paper's recipe take a few minutes on one GPU, so a crash loses less than ~10 minutes.
 checkpoint_every_n_steps: 500
-# In a SLURM batch task (SLURM_NTASKS set): on requeue_signal (sbatch --signal=USR1@<seconds>) Lightning saves
-# hpc_ckpt_<n>.ckpt into the run folder (named slurm_<job id>) and requeues the job, which then resumes there.
+# In a SLURM batch task (SLURM_NTASKS set): on requeue_signal (sbatch --signal=USR1@<seconds>) the run saves
+# checkpoints/requeue.ckpt at a batch end in its folder (named slurm_<job id>) and requeues the job, which then
+# resumes there.
 cluster:
   auto_requeue: true
   requeue_signal: SIGUSR1
 # Test the final weights on data.test_sets after fitting.
 test: true
+# What romni-train returns to Hydra's sweeper, for an optimising sweeper to minimise (sweeps/lr_search.yaml): a metric
+# the run logged, e.g. val/MAE (the mean validation MAE at the last validation); null returns nothing. A named
+# metric the run did not log is an error.
+objective: null
 # Refuse a run folder that already holds results (only reachable by naming hydra.run.dir by hand).
 overwrite: false
 # Free-form tags and grouping for the loggers (sweeps set these).

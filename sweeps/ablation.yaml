@@ -1,5 +1,6 @@
 # Paper Table III (ablation): the five variants at C = 4, trained on OmniThings for 30 epochs (the pretrain recipe),
-# tested on OmniThings, OmniHouse and Sunny. Five jobs, one per variant (conf/variant/).
+# tested on OmniThings, OmniHouse and Sunny. Fifteen jobs: the five variants (conf/variant/) x seeds 0, 1, 2, for the
+# report's means, standard deviations and intervals (seed=0 alone: five jobs).
 #   romni-train -m --config-dir sweeps --config-name ablation                      # real data (paths.data_root)
 #   romni-train -m --config-dir sweeps --config-name ablation profile=synthetic    # CPU-sized, synthetic presets
 # Runs: ${paths.runs_dir}/ablation/multirun/<time>/<job>/; report: romni-report <that folder> --out <dir>.
@@ -25,3 +26,4 @@ hydra:
   sweeper:
     params:
       variant: interleaving,all_weighting,no_grid_embedding,zero_context,full
+      seed: 0,1,2

@@ -53,6 +53,7 @@ def test_resume_without_checkpoint_is_one_line_from_the_console_script(tmp_path:
     (["model.backend=bogus"], "model.backend=bogus: expected one of auto, reference"),
     (["precision=fp16"], "precision=fp16: expected one of fp32, bf16, fp16-mixed"),
     (["checkpoint_every_n_steps=-3"], "checkpoint_every_n_steps=-3"),
+    (["objective=val/bogus"], "objective=val/bogus: this run logged no such metric; it logged "),
 ])
 def test_bad_keys_are_named(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
                             tiny_dataset: Callable[..., Path], argv: list[str], expected: str) -> None:
@@ -94,3 +95,18 @@ def test_full_error_shows_the_traceback(monkeypatch: pytest.MonkeyPatch, capsys:
     monkeypatch.setenv("HYDRA_FULL_ERROR", "1")
     with pytest.raises(train_app.TrainConfigError, match="model.backend=bogus"):
         train_app.main()
+
+
+def test_missing_logger_package_names_the_extra(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
+                                                tiny_dataset: Callable[..., Path]) -> None:
+    import lightning.fabric.loggers.tensorboard as tb
+
+    # This environment may have tensorboard installed; a user's may not.
+    monkeypatch.setattr(tb, "_TENSORBOARD_AVAILABLE", False)
+    monkeypatch.setattr(tb, "_TENSORBOARDX_AVAILABLE", False)
+    argv = [a for a in _tiny(tiny_dataset().parent) if not a.startswith("logger=")]
+    status, out = _main(monkeypatch, capsys, *argv, "logger=tensorboard")
+    assert status == 2 and "Traceback" not in out
+    assert "romni-train: error: logger.tensorboard (lightning.pytorch.loggers.TensorBoardLogger) needs a package " \
+           "that is not installed" in out
+    assert "pip install -e '.[tensorboard]'" in out

@@ -44,6 +44,10 @@ def test_each_deviation_is_named() -> None:
     # A datamodule that says nothing about the recipe counts as other data.
     assert recipe_record(_cfg("experiment=pretrain", "precision=fp16-mixed"), object(), "pretrain")["deviations"] \
         == ["data"]
+    # A step budget and a one-cycle laid out past the run (the synthetic profile).
+    short = recipe_record(_cfg("experiment=pretrain", "precision=fp16-mixed", "trainer.max_steps=300",
+                               "module.schedule_steps=7000"), _DataModule([]), "pretrain")
+    assert short["deviations"] == ["epochs", "schedule"] and short["epochs"]["run_steps"] == 300
 
 
 def test_the_main_job_is_no_paper_run() -> None:

@@ -57,30 +57,35 @@ def resolved(cfg: DictConfig, key: str) -> Any:
 
 
 PROFILES = {
-    # profile -> (data module, pretrain epochs, finetune epochs, trainer accelerator)
-    "real": ("OmniMVSDataModule", 30, 15, "gpu"),
-    "synthetic": ("SyntheticDataModule", 2, 1, "cpu"),
+    # profile -> (data module, pretrain (epochs, steps), finetune (epochs, steps), trainer accelerator, iterations)
+    "real": ("OmniMVSDataModule", (30, -1), (15, -1), "gpu", 12),
+    "synthetic": ("SyntheticDataModule", (-1, 1800), (-1, 500), "cpu", 6),
 }
+
+
+def _schedule(cfg: DictConfig) -> tuple[int, int]:
+    return int(cfg.trainer.max_epochs), int(resolved(cfg, "trainer.max_steps"))
 
 
 @pytest.mark.parametrize("profile", sorted(PROFILES))
 def test_ablation_expands_to_the_five_rows(profile: str) -> None:
-    module, epochs, _, accelerator = PROFILES[profile]
+    module, schedule, _, accelerator, iters = PROFILES[profile]
     jobs = sweep_jobs("ablation", f"profile={profile}")
-    assert jobs == [[f"variant={v}"] for v in VARIANT_MODELS]
-    for (override,) in jobs:
+    assert jobs == [[f"variant={v}", f"seed={seed}"] for v in VARIANT_MODELS for seed in (0, 1, 2)]
+    for override, seed_override in jobs:
         variant = override.split("=", 1)[1]
-        cfg = compose_sweep("ablation", f"profile={profile}", override)
+        cfg = compose_sweep("ablation", f"profile={profile}", override, seed_override)
+        assert cfg.seed == int(seed_override.split("=")[1])
         target, grid, context = VARIANT_MODELS[variant]
         assert cfg.variant == variant
         assert cfg.model.volume_generator._target_ == f"romnistereo.model.{target}"
         assert cfg.model.volume_generator.get("grid_embedding") == grid
         assert cfg.model.context._target_ == f"romnistereo.model.{context}"
-        assert cfg.model.base_channel == 4 and cfg.model.iters == 12
+        assert cfg.model.base_channel == 4 and cfg.model.iters == iters
         assert cfg.data._target_ == f"romnistereo.data.datamodule.{module}"
         assert resolved(cfg, "data.train_sets") == ["omnithings"]
         assert resolved(cfg, "data.test_sets") == ["omnithings", "omnihouse", "sunny"]
-        assert cfg.trainer.max_epochs == epochs and cfg.trainer.accelerator == accelerator
+        assert _schedule(cfg) == schedule and cfg.trainer.accelerator == accelerator
         assert (cfg.task_name, cfg.stage, cfg.group, cfg.init_from) == ("ablation", "pretrain", "ablation", None)
         assert resolved(cfg, "tags") == ["ablation", variant, "C=4", "pretrain"]
         wandb = {k: resolved(cfg, f"logger.wandb.{k}") for k in ("group", "job_type", "tags", "name")}
@@ -91,7 +96,7 @@ def test_ablation_expands_to_the_five_rows(profile: str) -> None:
 @pytest.mark.parametrize("profile", sorted(PROFILES))
 @pytest.mark.parametrize("stage", ["pretrain", "finetune"])
 def test_main_table_expands_per_c(profile: str, stage: str) -> None:
-    module, pre_epochs, fine_epochs, accelerator = PROFILES[profile]
+    module, pre_schedule, fine_schedule, accelerator, _ = PROFILES[profile]
     name = f"main_table_{stage}"
     jobs = sweep_jobs(name, f"profile={profile}")
     assert jobs == [[f"model.base_channel={c}"] for c in (4, 8, 32, 64)]
@@ -108,12 +113,12 @@ def test_main_table_expands_per_c(profile: str, stage: str) -> None:
         assert resolved(cfg, "tags") == ["main_table", "full", f"C={channels}", stage]
         assert resolved(cfg, "logger.wandb.job_type") == stage
         if stage == "pretrain":
-            assert resolved(cfg, "data.train_sets") == ["omnithings"] and cfg.trainer.max_epochs == pre_epochs
+            assert resolved(cfg, "data.train_sets") == ["omnithings"] and _schedule(cfg) == pre_schedule
             assert cfg.init_from is None
         else:
-            assert resolved(cfg, "data.train_sets") == ["omnihouse", "sunny"] and cfg.trainer.max_epochs == fine_epochs
-            # The finetune job of C finds the newest finished pretrain run of the same C.
-            assert cfg.init_from == f"latest:main_table_pretrain_C{channels}"
+            assert resolved(cfg, "data.train_sets") == ["omnihouse", "sunny"] and _schedule(cfg) == fine_schedule
+            # The finetune job of C and seed finds the newest finished pretrain run of the same C and seed.
+            assert resolved(cfg, "init_from") == f"latest:main_table_pretrain_C{channels}:seed=0"
 
 
 def test_real_profile_reads_the_data_root(tmp_path: Path) -> None:
@@ -134,8 +139,8 @@ def test_synthetic_profile_alone_follows_the_stage() -> None:
     with initialize_config_dir(str(CONF), version_base="1.3"):
         fine = compose("train", overrides=["experiment=finetune", "profile=synthetic"])
         plain = compose("train", overrides=["profile=synthetic"])
-    assert list(fine.data.train_sets) == ["omnihouse", "sunny"] and fine.trainer.max_epochs == 1
-    assert list(plain.data.train_sets) == ["omnithings"] and plain.trainer.max_epochs == 2
+    assert list(fine.data.train_sets) == ["omnihouse", "sunny"] and _schedule(fine) == (-1, 500)
+    assert list(plain.data.train_sets) == ["omnithings"] and _schedule(plain) == (-1, 1800)
 
 
 def _romni_train() -> list[str]:
@@ -155,7 +160,8 @@ def _tiny_overrides(root: Path) -> list[str]:
 def test_multirun_with_ddp_stops_at_once(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
     root = tiny_dataset("omnithings").parent
     cmd = [*_romni_train(), "-m", "--config-dir", "sweeps", "--config-name", "ablation", *_tiny_overrides(root),
-           "data.test_sets=[omnithings]", "trainer=ddp_cpu", "trainer.devices=2", "variant=full,interleaving"]
+           "data.test_sets=[omnithings]", "trainer=ddp_cpu", "trainer.devices=2", "variant=full,interleaving",
+           "seed=0"]
     start = time.monotonic()
     proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=180,
                           env={**os.environ, "HYDRA_FULL_ERROR": "0"})
@@ -196,3 +202,53 @@ def test_main_table_sweeps_chain_pretrain_to_finetune(tiny_dataset: Callable[...
     main_table = report.tables[1]
     assert {row.key: row.n for row in main_table.rows if row.n} == {"C4-pretrain": 1, "C8-pretrain": 1,
                                                                     "C4-finetune": 1, "C8-finetune": 1}
+
+
+def test_lr_search_minimises_the_objective(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
+    """sweeps/lr_search.yaml, unchanged but for sizes: Optuna proposes rates in its interval, each job returns its
+    validation MAE, and the reported best is the lowest of the trials' last logged val/MAE."""
+    pytest.importorskip("hydra_plugins.hydra_optuna_sweeper",
+                        reason="the Optuna sweeper is an extra: pip install -e '.[search]'")
+    root = tiny_dataset("omnithings").parent
+    cmd = [*_romni_train(), "-m", "--config-dir", "sweeps", "--config-name", "lr_search", "data=omnithings",
+           *_tiny_overrides(root), "data.test_sets=[omnithings]", "trainer.max_time=null",
+           "trainer.check_val_every_n_epoch=1", "hydra.sweeper.n_trials=3", "hydra.sweeper.sampler.n_startup_trials=2"]
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
+    runs = Path(os.environ["ROMNI_RUNS_DIR"])
+    (result,) = runs.glob("lr_search/multirun/*/optimization_results.yaml")
+    best = yaml.safe_load(result.read_text())
+    jobs = sorted(result.parent.glob("*/csv/metrics.csv"))
+    assert len(jobs) == 3
+    trials: dict[float, float] = {}
+    for metrics in jobs:
+        rate = float(yaml.safe_load((metrics.parents[1] / "config.yaml").read_text())["module"]["lr"])
+        assert 2e-4 <= rate <= 5e-3
+        rows = [line.split(",") for line in metrics.read_text().splitlines()]
+        column = rows[0].index("val/MAE")
+        trials[rate] = [float(r[column]) for r in rows[1:] if len(r) > column and r[column]][-1]
+    assert best["best_value"] == pytest.approx(min(trials.values()))
+    assert best["best_params"]["module.lr"] == pytest.approx(min(trials, key=trials.__getitem__))
+
+
+def test_latest_finds_the_parent_of_the_same_seed(tmp_path: Path) -> None:
+    from romnistereo.apps.common import RunFolderError, resolve_init_source
+
+    def finished(name: str, seed: int) -> Path:
+        run = tmp_path / "main_table_pretrain_C4" / "multirun" / name
+        (run / "checkpoints").mkdir(parents=True)
+        (run / "checkpoints" / "last.ckpt").write_bytes(b"")
+        (run / "config.yaml").write_text(yaml.safe_dump({"seed": seed}))
+        (run / "metrics.json").write_text("{}")
+        return run
+
+    seed0 = finished("0", 0)
+    seed1 = finished("1", 1)
+    newer = (seed0 / "metrics.json").stat().st_mtime + 10
+    os.utime(seed1 / "metrics.json", (newer, newer))  # seed 1's is the newest run overall
+    assert resolve_init_source("latest:main_table_pretrain_C4", tmp_path) == seed1
+    assert resolve_init_source("latest:main_table_pretrain_C4:seed=0", tmp_path) == seed0
+    with pytest.raises(RunFolderError, match="no finished 'main_table_pretrain_C4' run with seed=2"):
+        resolve_init_source("latest:main_table_pretrain_C4:seed=2", tmp_path)
+    with pytest.raises(RunFolderError, match="expected latest:<task> or latest:<task>:seed=<whole number>"):
+        resolve_init_source("latest:main_table_pretrain_C4:lr=1", tmp_path)

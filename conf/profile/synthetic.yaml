@@ -1,27 +1,41 @@
 # @package _global_
-# One switch from the paper's real data to a CPU-sized run on the synthetic presets (omnithings, omnihouse, sunny,
+# One switch from the paper's real data to CPU-sized runs on the synthetic presets (omnithings, omnihouse, sunny,
 # cloudy, sunset; rendered once into ${paths.cache_dir}/synthetic and reused): `profile=synthetic`.
 # The preset names are the real datasets' names, so a sweep's data.train_sets / data.test_sets carry over; the
-# schedule shrinks per stage. Sized so that the 5-variant ablation sweep ends on 2 CPU cores within an hour.
+# schedule is set per stage in steps. Sized so that the ablation sweep (5 variants x 3 seeds) ends on 2 CPU cores
+# within 90 minutes and every variant learns (each run's MAE well under the constant predictor's); the measurements
+# behind each choice: BENCHMARKS.md, "Synthetic ablation budget".
 defaults:
-  - override /data: synthetic
+  - override /data: synthetic_main   # 1/8 of the urban rig: 96x100 fisheyes -> 32x128 panorama, N = 32
   - override /trainer: cpu
-  - override /logger: wandb      # CSV + wandb offline files in every run folder
+  - override /logger: wandb          # CSV + wandb offline files in every run folder
+  # A sweep's jobs side by side, one per CPU: at this size a step is mostly per-operator overhead that a second
+  # thread does not share, so two one-thread jobs do about twice the work of one two-thread job.
+  - override /hydra/launcher: cpu_parallel
 profile:
   name: synthetic
-  # Epochs and train sets per stage (a run without a stage takes the pretrain values). A sweep's own
+  # Training steps and train sets per stage (a run without a stage takes the pretrain values). A sweep's own
   # data.train_sets wins over these (the sweep file is merged last).
-  epochs:
-    pretrain: 2
-    finetune: 1
+  steps:
+    pretrain: 1800
+    finetune: 500
   train_sets:
     pretrain: [omnithings]
     finetune: [omnihouse, sunny]
 data:
   train_sets: ${oc.select:profile.train_sets.${oc.select:stage,pretrain},${profile.train_sets.pretrain}}
   test_sets: [omnithings, omnihouse, sunny, cloudy, sunset]
-  frames: 32                   # per preset: 25 train (3 of them validation), 7 test
-  max_val_frames: 4
-  max_test_frames: 8
+  num_workers: 0               # one process per job: loading a 1/8-size frame is a few % of a step
+model:
+  iters: 6                     # train and test: at 12 iterations half the steps fit (recorded as a deviation)
+module:
+  # A high, nearly constant rate: the one-cycle is laid out over 7000 steps, so it is still near its peak when the
+  # run stops; annealed over the run's own length the same steps learn far less.
+  lr: 1.4e-3
+  schedule_steps: 7000
 trainer:
-  max_epochs: ${oc.select:profile.epochs.${oc.select:stage,pretrain},${profile.epochs.pretrain}}
+  max_epochs: -1
+  max_steps: ${oc.select:profile.steps.${oc.select:stage,pretrain},${profile.steps.pretrain}}
+  max_time: null
+  val_check_interval: null
+  check_val_every_n_epoch: 5

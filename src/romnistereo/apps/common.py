@@ -7,8 +7,12 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
+import yaml
+from hydra.errors import CompactHydraException
 from omegaconf import OmegaConf
+from omegaconf.errors import InterpolationResolutionError
 
+from romnistereo.data.loading import available_cpus
 from romnistereo.training.lineage import RunFolderError, newest_checkpoint, resolve_checkpoint, run_dir_of
 
 #: The package holding the Hydra configs: the project's conf/ folder, installed under this name by the wheel and by
@@ -33,26 +37,47 @@ def config_path() -> str:
     return f"pkg://{CONF_PACKAGE}"
 
 
-def latest_finished_run(runs_dir: str | os.PathLike, task_name: str) -> Path:
-    """The newest run folder of ``task_name`` under ``runs_dir`` that finished (has metrics.json and last.ckpt).
+def latest_finished_run(runs_dir: str | os.PathLike, task_name: str, seed: int | None = None) -> Path:
+    """The newest run folder of ``task_name`` under ``runs_dir`` that finished (has metrics.json and last.ckpt);
+    with ``seed``, the newest of those whose ``config.yaml`` has that seed.
 
-    Sweeps use it so that a finetune job finds its pretrain parent without hand-editing (``latest:<task_name>``).
+    Sweeps use it so that a finetune job finds its pretrain parent without hand-editing (``latest:<task_name>``,
+    ``latest:<task_name>:seed=<n>``).
     """
     base = Path(runs_dir).expanduser() / task_name
     candidates = [p.parent.parent for p in base.glob("**/checkpoints/last.ckpt") if (p.parent.parent / "metrics.json").is_file()]
+    if seed is not None:
+        candidates = [p for p in candidates if _run_seed(p) == seed]
     if not candidates:
+        which = f"'{task_name}' run" + ("" if seed is None else f" with seed={seed}")
         raise RunFolderError(
-            f"{base}: no finished '{task_name}' run (a folder with checkpoints/last.ckpt and metrics.json); "
+            f"{base}: no finished {which} (a folder with checkpoints/last.ckpt and metrics.json); "
             f"run that stage first or pass init_from=<checkpoint or run folder>"
         )
     return max(candidates, key=lambda p: (p / "metrics.json").stat().st_mtime)
 
 
+def _run_seed(run_dir: Path) -> int | None:
+    config = run_dir / "config.yaml"
+    if not config.is_file():
+        return None
+    seed = (yaml.safe_load(config.read_text()) or {}).get("seed")
+    return int(seed) if seed is not None else None
+
+
 def resolve_init_source(source: str, runs_dir: str | os.PathLike) -> Path:
-    """``latest:<task>`` -> that task's newest finished run folder; anything else is a path."""
-    if str(source).startswith("latest:"):
-        return latest_finished_run(runs_dir, str(source).split(":", 1)[1])
-    return Path(str(source)).expanduser()
+    """``latest:<task>`` / ``latest:<task>:seed=<n>`` -> that task's newest finished run folder (of that seed);
+    anything else is a path."""
+    text = str(source)
+    if text.startswith("latest:"):
+        task, _, option = text.split(":", 1)[1].partition(":")
+        if not option:
+            return latest_finished_run(runs_dir, task)
+        key, _, value = option.partition("=")
+        if key != "seed" or not value.strip().lstrip("-").isdigit():
+            raise RunFolderError(f"init_from={text}: expected latest:<task> or latest:<task>:seed=<whole number>")
+        return latest_finished_run(runs_dir, task, seed=int(value))
+    return Path(text).expanduser()
 
 
 def slurm_job_tag() -> str | None:
@@ -114,6 +139,24 @@ def _wandb_offline_resolver() -> bool:
     return os.environ.get("WANDB_MODE", "offline") != "online"
 
 
+class LauncherConfigError(InterpolationResolutionError, CompactHydraException):
+    """A launcher key that cannot resolve: Hydra prints its message only (a compact error), as for a bad
+    override, since it is raised before any job runs."""
+
+
+def _slurm_tasks_resolver(devices: object) -> int:
+    # sbatch needs a number of tasks per node; -1 / "auto" (all visible GPUs) only exists once the job runs.
+    try:
+        tasks = int(str(devices))
+    except ValueError:
+        tasks = -1
+    if tasks < 1:
+        raise LauncherConfigError(
+            f"hydra/launcher=slurm needs trainer.devices as a GPU count per node (one SLURM task each), got "
+            f"{devices!r}: set trainer.devices=<GPUs per node>, e.g. trainer.devices=4")
+    return tasks
+
+
 def register_resolvers() -> None:
     """Register the ``romni_*`` OmegaConf resolvers the configs use (idempotent)."""
     resolvers: dict[str, Callable[..., object]] = {
@@ -122,6 +165,8 @@ def register_resolvers() -> None:
         "romni_uid": lambda: str(os.getpid()),
         "romni_log_version": _log_version_resolver,
         "romni_wandb_offline": _wandb_offline_resolver,
+        "romni_slurm_tasks": _slurm_tasks_resolver,
+        "romni_cpus": available_cpus,
     }
     for name, fn in resolvers.items():
         if not OmegaConf.has_resolver(name):

@@ -8,6 +8,7 @@ a folder) is reported in a line naming it, with exit status 2; ``HYDRA_FULL_ERRO
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import os
 import signal
@@ -21,6 +22,7 @@ import lightning as L
 import torch
 import yaml
 from hydra.core.hydra_config import HydraConfig
+from hydra.errors import InstantiationException
 from hydra.types import RunMode
 from hydra.utils import instantiate
 from lightning.pytorch.plugins.environments import SLURMEnvironment
@@ -40,6 +42,7 @@ from romnistereo.apps.common import (
 from romnistereo.apps.console import metrics_table
 from romnistereo.apps.inference import report_errors
 from romnistereo.geometry import ConfigError
+from romnistereo.training.callbacks import RequeueOnSignal
 from romnistereo.training.checkpoint_io import AtomicCheckpointIO
 from romnistereo.training.lineage import RUN_CONFIG, init_from, newest_checkpoint
 from romnistereo.training.module import RomniStereoModule
@@ -109,7 +112,7 @@ def _is_child_process() -> bool:
 
 
 def check_multirun_strategy(cfg: DictConfig) -> None:
-    """Refuse a Hydra multirun whose jobs would each launch multi-process DDP with the basic launcher.
+    """Refuse a Hydra multirun whose jobs would each launch multi-process DDP with a local launcher (basic, joblib).
 
     Lightning re-executes ``sys.argv`` for the extra ranks, which under ``-m`` re-launches the whole sweep
     (a known Lightning + Hydra fault): stop at once instead of hanging.
@@ -125,11 +128,11 @@ def check_multirun_strategy(cfg: DictConfig) -> None:
     multi = (isinstance(devices, int) and (devices > 1 or devices == -1)) or (
         isinstance(devices, (list, str)) and str(devices) not in ("1", "auto")
     ) or int(cfg.trainer.get("num_nodes", 1)) > 1
-    if multi and "BasicLauncher" in launcher:
+    if multi and ("BasicLauncher" in launcher or "JoblibLauncher" in launcher):
         raise RunFolderError(
             "a Hydra multirun (-m) with a multi-process DDP trainer (trainer.devices="
             f"{devices}) would re-launch the whole sweep from every rank. Run the sweep's jobs with one process "
-            "each (trainer=cpu / trainer=gpu), or use the submitit launcher (hydra/launcher=submitit_slurm), "
+            "each (trainer=cpu / trainer=gpu), or use the submitit launcher (hydra/launcher=slurm), "
             "which starts every job's processes itself"
         )
 
@@ -183,12 +186,26 @@ def save_run_config(cfg: DictConfig, run_dir: Path, lineage: dict[str, Any] | No
     os.replace(tmp, path)
 
 
+def _instantiate_logger(key: str, node: DictConfig) -> Any:
+    """``logger.<key>``; a logger whose package is missing is a one-line error naming the extra that installs it."""
+    try:
+        return instantiate(node)
+    except InstantiationException as err:
+        missing = err.__cause__ if isinstance(err.__cause__, ImportError) else None
+        if missing is None:
+            raise
+        extras = importlib.metadata.metadata("romnistereo").get_all("Provides-Extra") or []
+        fix = f"pip install -e '.[{key}]'" if key in extras else "install the package it names"
+        raise TrainConfigError(f"logger.{key} ({node.get('_target_')}) needs a package that is not installed "
+                               f"({' '.join(str(missing).split())}): {fix}, or choose another logger=") from err
+
+
 def build_trainer(cfg: DictConfig, extra_callbacks: list[Any] | None = None) -> L.Trainer:
     """The trainer of ``cfg.trainer`` with the run's loggers, callbacks and plugins: atomic checkpoint writes, the
     precision plugin of a mixed ``trainer.precision`` (:mod:`romnistereo.training.precision`) and, in a SLURM
-    batch task, Lightning's ``SLURMEnvironment`` with ``cluster.auto_requeue`` / ``cluster.requeue_signal``: on
-    that signal it saves ``hpc_ckpt_<n>.ckpt`` into the run folder and requeues the job."""
-    loggers = [instantiate(v) for v in (cfg.get("logger") or {}).values() if v is not None]
+    batch task, Lightning's ``SLURMEnvironment`` plus, with ``cluster.auto_requeue``, :class:`RequeueOnSignal` on
+    ``cluster.requeue_signal``: it saves ``checkpoints/requeue.ckpt`` at a batch end and requeues the job."""
+    loggers = [_instantiate_logger(key, v) for key, v in (cfg.get("logger") or {}).items() if v is not None]
     callbacks = [instantiate(v) for v in (cfg.get("callbacks") or {}).values() if v is not None]
     callbacks += list(extra_callbacks or [])
     plugins: list[Any] = [AtomicCheckpointIO()]
@@ -202,8 +219,11 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[Any] | None = None) -> 
         requeue = str(cluster.get("requeue_signal", "SIGUSR1"))
         if requeue not in signal.Signals.__members__:
             raise TrainConfigError(f"cluster.requeue_signal={requeue}: expected a signal name such as SIGUSR1")
-        plugins.append(SLURMEnvironment(auto_requeue=bool(cluster.get("auto_requeue", True)),
-                                        requeue_signal=signal.Signals[requeue]))
+        # Lightning's SLURM environment (ranks, addresses) without its own requeue handler: RequeueOnSignal saves
+        # at a batch end instead of mid-step.
+        plugins.append(SLURMEnvironment(auto_requeue=False, requeue_signal=signal.Signals[requeue]))
+        if bool(cluster.get("auto_requeue", True)):
+            callbacks.append(RequeueOnSignal(signal.Signals[requeue]))
     return instantiate(cfg.trainer, logger=loggers or False, callbacks=callbacks, plugins=plugins, **overrides)
 
 
@@ -223,11 +243,32 @@ def _resume_checkpoint(cfg: DictConfig, run_dir: Path) -> Path | None:
 
 def run(cfg: DictConfig) -> Path:
     """Fit, test, write ``metrics.json``; return the run folder."""
+    return _run_and_close(cfg)[0]
+
+
+def optimize(cfg: DictConfig) -> float | None:
+    """Fit and test as :func:`run`; return the configured ``objective`` for Hydra's optimising sweepers."""
+    return _run_and_close(cfg)[1]
+
+
+def _objective(cfg: DictConfig, scalars: dict[str, float]) -> float | None:
+    name = cfg.get("objective")
+    if name is None:
+        return None
+    if str(name) not in scalars:
+        raise TrainConfigError(f"objective={name}: this run logged no such metric; it logged "
+                               f"{', '.join(sorted(scalars)) or 'none'} (validation needs data.max_val_frames > 0, "
+                               "test metrics test=true)")
+    return scalars[str(name)]
+
+
+def _run_and_close(cfg: DictConfig) -> tuple[Path, float | None]:
     failed = True
     try:
-        run_dir = _run(cfg)
+        run_dir, scalars = _run(cfg)
+        value = _objective(cfg, scalars)
         failed = False
-        return run_dir
+        return run_dir, value
     finally:
         # A wandb run left open is re-used by the next job of a Hydra multirun (Lightning's WandbLogger takes
         # over wandb.run): close it so that every job logs into its own run.
@@ -235,7 +276,9 @@ def run(cfg: DictConfig) -> Path:
             sys.modules["wandb"].finish(exit_code=1 if failed else 0)
 
 
-def _run(cfg: DictConfig) -> Path:
+def _run(cfg: DictConfig) -> tuple[Path, dict[str, float]]:
+    """Fit and test; the run folder and the run's last scalar metrics (``val/...`` at the last validation,
+    ``test/<set>/<metric>``)."""
     check_multirun_strategy(cfg)
     validate_config(cfg)
     run_dir = Path(cfg.paths.run_dir)
@@ -264,14 +307,17 @@ def _run(cfg: DictConfig) -> Path:
                                         "lineage/parent_sha256": lineage["parent_sha256"]})
 
     trainer.fit(module, datamodule=datamodule, ckpt_path=str(resume_ckpt) if resume_ckpt else None)
+    scalars = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
     if trainer.is_global_zero:
         # The accelerations training ran with (the test's timing below adds its own numbers to the same record).
         (run_dir / TIMING_FILE).write_text(json.dumps({"backend": module.backend,
-                                                       "accelerations": module.accelerations}, indent=2))
+                                                       "accelerations": module.accelerations,
+                                                       "threads": torch.get_num_threads()}, indent=2))
 
     if cfg.get("test", True) and datamodule.test_names:
         trainer.test(module, datamodule=datamodule)
         results = getattr(module, "test_results", {})
+        scalars.update({f"test/{name}/{k}": float(v) for name, values in results.items() for k, v in values.items()})
         if trainer.is_global_zero:
             (run_dir / METRICS_FILE).write_text(json.dumps(results, indent=2))
             (run_dir / TIMING_FILE).write_text(json.dumps(getattr(module, "test_timing", {}), indent=2))
@@ -282,7 +328,7 @@ def _run(cfg: DictConfig) -> Path:
                 (run_dir / BASELINE_FILE).write_text(json.dumps(baseline, indent=2))
     if trainer.is_global_zero:
         print(f"run folder: {run_dir}")
-    return run_dir
+    return run_dir, scalars
 
 
 def _check_resume_argument(argv: list[str]) -> None:
@@ -298,7 +344,7 @@ def _check_resume_argument(argv: list[str]) -> None:
 def main() -> None:
     """Console entry point (``romni-train``)."""
     register_resolvers()
-    task = report_errors("romni-train")(run)
+    task = report_errors("romni-train")(optimize)
     report_errors("romni-train")(_check_resume_argument)(sys.argv[1:])
     hydra.main(version_base="1.3", config_path=config_path(), config_name="train")(task)()
 

@@ -11,7 +11,8 @@ The record, for the report to read::
 
 Deviation names: ``experiment`` (no paper experiment was named), the datamodule's own (``recipe_deviations()``:
 ``data``, ``validation frames``, ``grids``; a datamodule without that method counts as ``data``), ``epochs``
-(``trainer.max_epochs`` against the paper's), ``iterations`` (``module.train_iters`` / ``eval_iters`` against
+(``trainer.max_epochs`` against the paper's, or a step or time limit), ``schedule`` (``module.schedule_steps``: a
+one-cycle not laid out over the run), ``iterations`` (``module.train_iters`` / ``eval_iters`` against
 12 / 12) and ``precision`` (against the official fp16 autocast with a gradient scaler, ``precision=fp16-mixed``).
 """
 
@@ -52,11 +53,15 @@ def recipe_record(cfg: DictConfig, datamodule: object, experiment: str | None) -
     if epochs != paper["epochs"] or cfg.trainer.get("max_steps", -1) not in (-1, None) \
             or cfg.trainer.get("max_time") is not None:
         deviations.append("epochs")
+    if cfg.module.get("schedule_steps") is not None:
+        deviations.append("schedule")
     if (int(cfg.module.train_iters), int(cfg.module.eval_iters)) != (paper["train_iters"], paper["eval_iters"]):
         deviations.append("iterations")
     if str(cfg.get("precision") or "fp32") != paper["precision"]:
         deviations.append("precision")
     record_epochs: dict[str, Any] = {"run": epochs, "paper": paper["epochs"]}
+    if cfg.trainer.get("max_steps", -1) not in (-1, None):
+        record_epochs["run_steps"] = int(cfg.trainer.max_steps)
     if "official_readme_epochs" in paper:
         record_epochs["official_readme"] = paper["official_readme_epochs"]
     return {"paper": not deviations, "experiment": stage, "paper_experiment": paper_experiment,
