@@ -275,3 +275,32 @@ def test_axis_ticks_are_round() -> None:
     assert nice_ticks(0.5, 1.0) == [0.6, 0.8, 1.0]
     assert [round(10 ** t, 9) for t in log_ticks(0.0, 1.0)] == [1.0, 2.0, 5.0, 10.0]
     assert [round(10 ** t, 9) for t in log_ticks(-4.0, 1.0)] == [1e-4, 1e-3, 1e-2, 0.1, 1.0, 10.0]
+
+
+def test_finetune_effect_by_hand(tmp_path: Path) -> None:
+    """Parents and children of C = 4 side by side: MAE on OmniHouse 10, 12, 14 -> 6, 7, 8 (mean 12 -> 7)."""
+    from romnistereo.report.stats import LOWER, finetune_effects
+
+    parents, children = [10.0, 12.0, 14.0], [6.0, 7.0, 8.0]
+    for seed, (before, after) in enumerate(zip(parents, children)):
+        for stage, value in (("pretrain", before), ("finetune", after)):
+            metrics = {"omnihouse": {m: value for m in METRICS}, "sunny": {m: 5.0 for m in METRICS}}
+            make_run(tmp_path, f"main_table_{stage}_C4/multirun/t/{seed}", channels=4, stage=stage,
+                     group="main_table", seed=seed, metrics=metrics)
+    main_table = {t.name: t for t in build_tables(collect([tmp_path]))}["main"]
+    effect = finetune_effects(main_table)[4]["omnihouse"]["MAE"]
+    assert (effect.pretrain.mean, effect.finetune.mean, effect.pretrain.n) == (12.0, 7.0, 3)
+    # Welch: variances 4/3 and 1/3, se = sqrt(5/3), df = (5/3)^2 / ((4/3)^2/2 + (1/3)^2/2) = 50/17.
+    half = t_quantile(0.975, 50 / 17) * math.sqrt(5 / 3)
+    assert effect.diff == pytest.approx(-5.0)
+    assert (effect.low, effect.high) == pytest.approx((-5.0 - half, -5.0 + half)) and -5.0 + half < 0
+    assert effect.verdict == LOWER
+    sunny = finetune_effects(main_table)[4]["sunny"]["MAE"]
+    assert sunny.diff == 0.0 and sunny.verdict == NOT_RESOLVED
+
+    report = build_report([tmp_path], tmp_path / "report")
+    doc = json.loads((report.out / "report.json").read_text())
+    assert doc["finetune"]["C4"]["omnihouse"]["MAE"]["pretrain"] == {"mean": 12.0, "std": 2.0, "n": 3}
+    assert doc["finetune"]["C4"]["omnihouse"]["MAE"]["verdict"] == LOWER
+    page = (report.out / "index.html").read_text()
+    assert 'id="finetune-effect"' in page and "12.00 &plusmn; 2.00 (n=3)" in page and "7.00 &plusmn; 1.00 (n=3)" in page

@@ -20,7 +20,13 @@ from typing import Any
 
 from romnistereo.report.collect import RunRecord, collect
 from romnistereo.report.html import render_html
-from romnistereo.report.stats import AblationStats, ablation_stats, stats_document
+from romnistereo.report.stats import (
+    AblationStats,
+    ablation_stats,
+    finetune_document,
+    finetune_effects,
+    stats_document,
+)
 from romnistereo.report.tables import (
     Table,
     build_tables,
@@ -111,14 +117,16 @@ def build_report(paths: Sequence[str | Path], out: str | Path, overwrite: bool =
     tables = build_tables(runs, paper)
     by_name = {t.name: t for t in tables}
     stats = ablation_stats(by_name["ablation"], paper)
-    document = {**stats_document(stats, by_name["ablation"]), "runs": [_run_summary(r) for r in runs]}
+    finetune = finetune_effects(by_name["main"])
+    document = {**stats_document(stats, by_name["ablation"]), "finetune": finetune_document(finetune),
+                "runs": [_run_summary(r) for r in runs]}
     texts = {
         "report.md": report_markdown(runs, tables, title),
         "ablation.md": table_markdown(by_name["ablation"]),
         "main_table.md": table_markdown(by_name["main"]),
         "ablation.tex": table_latex(by_name["ablation"]),
         "main_table.tex": table_latex(by_name["main"]),
-        "index.html": render_html(runs, tables, paper, title, [str(p) for p in paths], stats),
+        "index.html": render_html(runs, tables, paper, title, [str(p) for p in paths], stats, finetune),
         "report.json": json.dumps(_json_safe(document), indent=2, default=str, allow_nan=False) + "\n",
         "runs.json": json.dumps([_run_summary(r) for r in runs], indent=2, default=str) + "\n",
     }

@@ -17,7 +17,7 @@ from datetime import datetime
 from pathlib import Path
 
 from romnistereo.report.collect import METRICS, RunRecord
-from romnistereo.report.stats import FULL, LEVEL, AblationStats, Summary, t_quantile
+from romnistereo.report.stats import FULL, LEVEL, AblationStats, FinetuneEffect, Summary, t_quantile
 from romnistereo.report.tables import (
     DATASET_TITLES,
     MAIN,
@@ -338,6 +338,30 @@ _VERDICT_CLASS = {"paper's direction": "better", "against the paper": "worse"}
 _DASHES = ("", "5,3", "2,2", "8,3,2,3", "1,3")
 
 
+def _finetune_html(effects: Mapping[int, Mapping[str, Mapping[str, FinetuneEffect]]]) -> str:
+    """Per C: the pretrained parents and the fine-tuned children side by side on the finetune's datasets, with
+    ``finetune - pretrain`` and its interval over seeds."""
+    if not effects:
+        return ('<p class="small">No C of the main table has finished runs in both stages: no pretrain -&gt; '
+                'finetune comparison.</p>')
+    out = ['<table class="num stats" id="finetune-effect"><tr><th>C</th><th>dataset</th><th>metric</th>'
+           '<th>pretrained (parent)</th><th>fine-tuned (child)</th><th>finetune &minus; pretrain '
+           f'[{LEVEL:.0%} interval]</th><th>verdict</th></tr>']
+    for channels, per_dataset in sorted(effects.items()):
+        for dataset, per_metric in per_dataset.items():
+            for metric, e in per_metric.items():
+                interval = (f"[{e.low:+.2f}, {e.high:+.2f}]" if e.low is not None and e.high is not None
+                            else "[no interval: n &lt; 2]")
+                out.append(
+                    f'<tr data-kind="finetune" data-row="C{channels}" data-col="{_e(dataset)}/{_e(metric)}">'
+                    f"<td>{channels}</td><td>{_e(DATASET_TITLES.get(dataset, dataset))}</td><td>{_e(metric)}</td>"
+                    f"<td>{e.pretrain.mean:.2f} &plusmn; {e.pretrain.std:.2f} (n={e.pretrain.n})</td>"
+                    f"<td>{e.finetune.mean:.2f} &plusmn; {e.finetune.std:.2f} (n={e.finetune.n})</td>"
+                    f"<td>{e.diff:+.2f} {interval}</td><td>{_e(e.verdict)}</td></tr>")
+    out.append("</table>")
+    return "".join(out)
+
+
 def _stats_html(stats: AblationStats) -> str:
     """Per dataset: each variant's mean +- std (n), its difference to the full model with the interval, the verdict;
     then the constant predictor and Kendall's tau against the paper's rows."""
@@ -525,7 +549,8 @@ def _overlay_html(runs: Sequence[RunRecord]) -> str:
 
 
 def render_html(runs: Sequence[RunRecord], tables: Sequence[Table], paper: Mapping[tuple[str, str, str, str], float],
-                title: str, inputs: Sequence[str], stats: AblationStats | None = None) -> str:
+                title: str, inputs: Sequence[str], stats: AblationStats | None = None,
+                finetune: Mapping[int, Mapping[str, Mapping[str, FinetuneEffect]]] | None = None) -> str:
     """The dashboard as one HTML document."""
     counts: dict[str, int] = {}
     for run in runs:
@@ -544,6 +569,8 @@ def render_html(runs: Sequence[RunRecord], tables: Sequence[Table], paper: Mappi
     if stats is not None:
         parts += ["<h2>Ablation: what was resolved</h2>", _stats_html(stats), _bars_html(stats),
                   "<h2>Ablation: learning curves</h2>", _overlay_html(runs)]
+    if finetune is not None:
+        parts += ["<h2>Pretrain -&gt; finetune: what fine-tuning changed</h2>", _finetune_html(finetune)]
     parts += ["<h2>Inference time per frame</h2>", _runtime_html(runs, paper)]
     parts.append("<h2>Qualitative comparison</h2>")
     parts += [_qualitative_html(t) for t in tables]

@@ -334,3 +334,64 @@ def stats_document(stats: AblationStats, table: Table) -> dict[str, object]:
         "deviations": deviations,
         "warnings": stats.warnings,
     }
+
+
+# -- pretrain -> finetune -------------------------------------------------------------------------------------------
+
+LOWER, HIGHER = "lower after finetuning", "higher after finetuning"
+#: The finetune's training sets: where fine-tuning should lower the error.
+FINETUNE_SETS = ("omnihouse", "sunny")
+
+
+@dataclass
+class FinetuneEffect:
+    """One C on one dataset and metric: the pretrained parents, the fine-tuned children, ``finetune - pretrain``
+    with its Welch interval over seeds, and whether the interval says lower, higher or not resolved."""
+
+    pretrain: Summary
+    finetune: Summary
+    diff: float
+    low: float | None
+    high: float | None
+    verdict: str
+
+
+def finetune_effects(table: Table, datasets: Sequence[str] = FINETUNE_SETS
+                     ) -> dict[int, dict[str, dict[str, FinetuneEffect]]]:
+    """C -> dataset -> metric -> :class:`FinetuneEffect`, for every C of the main table (``C<c>-pretrain`` and
+    ``C<c>-finetune`` rows) with finished runs in both stages."""
+    rows = {row.key: row for row in table.rows}
+    out: dict[int, dict[str, dict[str, FinetuneEffect]]] = {}
+    for key, parent in rows.items():
+        if not key.endswith("-pretrain"):
+            continue
+        child = rows.get(key.replace("-pretrain", "-finetune"))
+        if child is None or not parent.runs or not child.runs:
+            continue
+        channels = int(key[1:].split("-")[0])
+        for dataset in datasets:
+            for metric in METRICS:
+                before = [v for r in parent.runs if (v := r.metrics.get(dataset, {}).get(metric)) is not None]
+                after = [v for r in child.runs if (v := r.metrics.get(dataset, {}).get(metric)) is not None]
+                if not before or not after:
+                    continue
+                diff, low, high, _ = welch_interval(after, before)
+                if low is None or high is None or (low <= 0.0 <= high):
+                    word = NOT_RESOLVED
+                else:
+                    word = LOWER if high < 0.0 else HIGHER
+                out.setdefault(channels, {}).setdefault(dataset, {})[metric] = FinetuneEffect(
+                    Summary(before), Summary(after), diff, low, high, word)
+    return out
+
+
+def finetune_document(effects: Mapping[int, Mapping[str, Mapping[str, FinetuneEffect]]]) -> dict[str, object]:
+    """The ``finetune`` part of ``report.json``: per ``C<c>``, dataset and metric the two stages and the change."""
+
+    def side(s: Summary) -> dict[str, object]:
+        return {"mean": s.mean, "std": s.std, "n": s.n}
+
+    return {f"C{c}": {d: {m: {"pretrain": side(e.pretrain), "finetune": side(e.finetune), "diff": e.diff,
+                              "low": _number(e.low), "high": _number(e.high), "level": LEVEL, "verdict": e.verdict}
+                          for m, e in per.items()} for d, per in per_dataset.items()}
+            for c, per_dataset in effects.items()}
