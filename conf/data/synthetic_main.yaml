@@ -1,5 +1,5 @@
 # The main job's data (experiment=main, the default): the synthetic default at 1/8 of the urban rig, CPU-sized so
-# that enough training steps (C = 8) fit into 6.5 minutes on 2 cores: 96x100 fisheyes -> 32x128 panorama, N = 32.
+# that enough training steps fit into 6.5 minutes on 2 cores: 96x100 fisheyes -> 32x128 panorama, N = 32.
 defaults:
   - synthetic
   - _self_
