@@ -3,8 +3,9 @@
 # cloudy, sunset; rendered once into ${paths.cache_dir}/synthetic and reused): `profile=synthetic`.
 # The preset names are the real datasets' names, so a sweep's data.train_sets / data.test_sets carry over; the
 # schedule is set per stage in steps. Sized so that the ablation sweep (5 variants x 3 seeds) ends on 2 CPU cores
-# within 90 minutes and every variant learns (each run's MAE well under the constant predictor's); the measurements
-# behind each choice: BENCHMARKS.md, "Synthetic ablation budget".
+# within 90 minutes (about 64); at this budget whether a run starts to match still depends on its seed
+# (sweeps/README.md, "What the synthetic ablation found"). The measurements behind each choice: BENCHMARKS.md,
+# "Synthetic ablation budget".
 defaults:
   - override /data: synthetic_main   # 1/8 of the urban rig: 96x100 fisheyes -> 32x128 panorama, N = 32
   - override /trainer: cpu
