@@ -304,3 +304,17 @@ def test_finetune_effect_by_hand(tmp_path: Path) -> None:
     assert doc["finetune"]["C4"]["omnihouse"]["MAE"]["verdict"] == LOWER
     page = (report.out / "index.html").read_text()
     assert 'id="finetune-effect"' in page and "12.00 &plusmn; 2.00 (n=3)" in page and "7.00 &plusmn; 1.00 (n=3)" in page
+
+
+def test_stage_budgets_in_steps_are_no_config_warning(tmp_path: Path) -> None:
+    """The synthetic profile's stages differ in trainer.max_steps as the paper's differ in epochs: no warning."""
+    import yaml
+
+    for stage, steps in (("pretrain", 1800), ("finetune", 500)):
+        run = make_run(tmp_path, f"main_table_{stage}_C4/multirun/t/0", channels=4, stage=stage, group="main_table",
+                       metrics={"omnihouse": {m: 5.0 for m in METRICS}})
+        config = yaml.safe_load((run / "config.yaml").read_text())
+        config["trainer"]["max_steps"] = steps
+        (run / "config.yaml").write_text(yaml.safe_dump(config))
+    main_table = {t.name: t for t in build_tables(collect([tmp_path]))}["main"]
+    assert not [w for w in main_table.warnings if "max_steps" in w], main_table.warnings

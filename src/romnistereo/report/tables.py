@@ -47,7 +47,7 @@ IGNORED_KEYS = ("variant", "model.base_channel", "stage", "seed", "data.seed", "
 #: ... and what a variant implies (ablation table).
 VARIANT_KEYS = ("model.volume_generator", "model.context")
 #: ... and what the stage implies (main table: pretrain on OmniThings 30 epochs vs finetune on OmniHouse+Sunny 15).
-STAGE_KEYS = ("data.train_sets", "data.val_mode", "trainer.max_epochs")
+STAGE_KEYS = ("data.train_sets", "data.val_mode", "trainer.max_epochs", "trainer.max_steps")
 
 
 @dataclass(frozen=True)
