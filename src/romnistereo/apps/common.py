@@ -13,7 +13,13 @@ from omegaconf import OmegaConf
 from omegaconf.errors import InterpolationResolutionError
 
 from romnistereo.data.loading import available_cpus
-from romnistereo.training.lineage import RunFolderError, newest_checkpoint, resolve_checkpoint, run_dir_of
+from romnistereo.training.lineage import (
+    RUN_CONFIG,
+    RunFolderError,
+    newest_checkpoint,
+    resolve_checkpoint,
+    run_dir_of,
+)
 
 #: The package holding the Hydra configs: the project's conf/ folder, installed under this name by the wheel and by
 #: the editable install alike (see setup.py).
@@ -58,7 +64,7 @@ def latest_finished_run(runs_dir: str | os.PathLike, task_name: str, seed: int |
 
 
 def _run_seed(run_dir: Path) -> int | None:
-    config = run_dir / "config.yaml"
+    config = run_dir / RUN_CONFIG
     if not config.is_file():
         return None
     seed = (yaml.safe_load(config.read_text()) or {}).get("seed")

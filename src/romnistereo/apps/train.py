@@ -221,7 +221,7 @@ def build_trainer(cfg: DictConfig, extra_callbacks: list[Any] | None = None) -> 
             raise TrainConfigError(f"cluster.requeue_signal={requeue}: expected a signal name such as SIGUSR1")
         # Lightning's SLURM environment (ranks, addresses) without its own requeue handler: RequeueOnSignal saves
         # at a batch end instead of mid-step.
-        plugins.append(SLURMEnvironment(auto_requeue=False, requeue_signal=signal.Signals[requeue]))
+        plugins.append(SLURMEnvironment(auto_requeue=False))
         if bool(cluster.get("auto_requeue", True)):
             callbacks.append(RequeueOnSignal(signal.Signals[requeue]))
     return instantiate(cfg.trainer, logger=loggers or False, callbacks=callbacks, plugins=plugins, **overrides)

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from statistics import NormalDist
 
 from romnistereo.report.collect import METRICS, RunRecord
-from romnistereo.report.tables import ABLATION, DATASETS, VARIANTS, Table
+from romnistereo.report.tables import ABLATION, CHANNELS, DATASETS, VARIANTS, Table
 
 FULL = "full"
 LEVEL = 0.95
@@ -362,13 +362,10 @@ def finetune_effects(table: Table, datasets: Sequence[str] = FINETUNE_SETS
     ``C<c>-finetune`` rows) with finished runs in both stages."""
     rows = {row.key: row for row in table.rows}
     out: dict[int, dict[str, dict[str, FinetuneEffect]]] = {}
-    for key, parent in rows.items():
-        if not key.endswith("-pretrain"):
+    for channels in CHANNELS:
+        parent, child = rows.get(f"C{channels}-pretrain"), rows.get(f"C{channels}-finetune")
+        if parent is None or child is None or not parent.runs or not child.runs:
             continue
-        child = rows.get(key.replace("-pretrain", "-finetune"))
-        if child is None or not parent.runs or not child.runs:
-            continue
-        channels = int(key[1:].split("-")[0])
         for dataset in datasets:
             for metric in METRICS:
                 before = [v for r in parent.runs if (v := r.metrics.get(dataset, {}).get(metric)) is not None]

@@ -6,7 +6,7 @@ import logging
 import math
 import platform
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import lightning as L
@@ -113,8 +113,8 @@ class RomniStereoModule(L.LightningModule):
             raise ValueError(f"nonfinite_loss must be 'raise' or 'skip', got {nonfinite_loss!r}")
         net_cfg = OmegaConf.to_container(net, resolve=True) if isinstance(net, DictConfig) else dict(net)
         self.save_hyperparameters({"net": net_cfg, "lr": lr, "weight_decay": weight_decay, "eps": eps,
-                                   "pct_start": pct_start, "schedule_steps": schedule_steps, "loss_gamma": loss_gamma, "train_iters": train_iters,
-                                   "eval_iters": eval_iters, "nonfinite_loss": nonfinite_loss, "freeze_bn": freeze_bn,
+                                   "pct_start": pct_start, "schedule_steps": schedule_steps, "loss_gamma": loss_gamma,
+                                   "train_iters": train_iters, "eval_iters": eval_iters, "nonfinite_loss": nonfinite_loss, "freeze_bn": freeze_bn,
                                    "data_spec": dict(data_spec or {})})
         self.net, self.backend = build_network(net_cfg)
         #: The accelerations applied to the network for the device it runs on (see ``backend``).
@@ -198,14 +198,17 @@ class RomniStereoModule(L.LightningModule):
         return [torch.cat([o[i] for o in outputs])[inverse] for i in range(len(outputs[0]))]
 
     @staticmethod
-    def _datasets(batch: Mapping[str, Any], key: str = "dataset") -> list[str]:
-        names = batch[key] if key in batch else batch["dataset"]
-        return [names] if isinstance(names, str) else list(names)
+    def _names(value: str | Sequence[str]) -> list[str]:
+        return [value] if isinstance(value, str) else list(value)
+
+    @classmethod
+    def _datasets(cls, batch: Mapping[str, Any]) -> list[str]:
+        return cls._names(batch["dataset"])
 
     @classmethod
     def _grids_names(cls, batch: Mapping[str, Any]) -> list[str]:
         """Whose sweep grids sweep each sample: its ``grids`` (``data.shared_grids``), else its own dataset's."""
-        return cls._datasets(batch, "grids")
+        return cls._names(batch.get("grids", batch["dataset"]))
 
     # -- steps -------------------------------------------------------------------------------------------------
 
