@@ -16,8 +16,11 @@ The recomputation runs the same function on the same inputs, without autograd, s
 the forward pass (the same kernels; any kernel choice that depends on grad mode must not change the values).
 Outside grad mode, or when the scope is disabled, ``cheap`` is a plain call and no hooks are installed.
 
-Use it only for functions without side effects (no BatchNorm running statistics, no randomness) whose inputs are
-not modified in place afterwards: the recipe replaces autograd's own check that a saved tensor was not changed.
+A marked tensor is recognised by its storage, geometry and autograd node (``grad_fn``). An in-place op in grad mode
+gives the tensor a new node, so a changed tensor is kept as usual instead of being recomputed to its old value
+(only public autograd API: no version counter). Use it only for functions without side effects (no BatchNorm
+running statistics, no randomness) whose inputs are not modified in place afterwards, and change no marked tensor
+in place under ``torch.no_grad()`` inside the scope: the recipe replaces autograd's own check for those.
 """
 
 from __future__ import annotations
@@ -64,12 +67,17 @@ class _Recipe:
 class _Slot:
     """What autograd keeps for one saved tensor in the scope: the tensor, or the recipe that replaced it."""
 
-    __slots__ = ("tensor", "version", "recipe")
+    __slots__ = ("tensor", "recipe")
 
     def __init__(self, tensor: Tensor) -> None:
         self.tensor: Tensor | None = tensor
-        self.version = tensor._version
         self.recipe: _Recipe | None = None
+
+
+#: A slot packed inside a :meth:`CheapRecompute.collect` block, with the autograd node of its tensor when it was
+#: saved. The node is held by the block's list only: a slot (held by the node that saved it) holding its own
+#: output's node would be a reference cycle.
+_Collected = tuple[_Slot, Any]
 
 
 def _key(t: Tensor) -> tuple:
@@ -88,9 +96,9 @@ class CheapRecompute:
         self._active = False
         self._hooks: Any = None
         self._collecting = 0
-        self._slots: list[_Slot] = []  # slots packed while a collect() block runs (cheap() opens one)
-        # key -> (weak reference to the tensor, its version when marked, recipe)
-        self._marked: dict[tuple, tuple[weakref.ref, int, _Recipe]] = {}
+        self._slots: list[_Collected] = []  # slots packed while a collect() block runs (cheap() opens one)
+        # key -> (weak reference to the tensor, its autograd node when marked, recipe); cleared when the scope ends
+        self._marked: dict[tuple, tuple[weakref.ref, Any, _Recipe]] = {}
 
     def __enter__(self) -> CheapRecompute:
         self._active = self.enabled and torch.is_grad_enabled()
@@ -121,11 +129,11 @@ class CheapRecompute:
         return self.recompute_as(out, fn, *inputs, saved=saved)
 
     @contextlib.contextmanager
-    def collect(self) -> Iterator[list[_Slot]]:
+    def collect(self) -> Iterator[list[_Collected]]:
         """Record what autograd saves inside the block (pass the list as ``saved`` to :meth:`recompute_as`)."""
         first = len(self._slots)
         self._collecting += 1
-        saved: list[_Slot] = []
+        saved: list[_Collected] = []
         try:
             yield saved
         finally:
@@ -134,7 +142,7 @@ class CheapRecompute:
             del self._slots[first:]
 
     def recompute_as(self, out: Tensor, fn: Callable[..., Tensor], *inputs: Any,
-                     saved: list[_Slot] | None = None) -> Tensor:
+                     saved: list[_Collected] | None = None) -> Tensor:
         """Mark ``out`` so that its savings in this scope keep ``fn(*inputs)`` instead: the later ones, and those
         recorded in ``saved`` (by :meth:`collect` around the ops that made ``out``). The recomputation must give
         the same values and strides; it may differ from the forward computation (e.g. one that also updated
@@ -143,25 +151,27 @@ class CheapRecompute:
             self._mark(out, fn, inputs, saved or [])
         return out
 
-    def _mark(self, out: Tensor, fn: Callable[..., Tensor], inputs: tuple[Any, ...], slots: list[_Slot]) -> None:
+    def _mark(self, out: Tensor, fn: Callable[..., Tensor], inputs: tuple[Any, ...], slots: list[_Collected]) -> None:
         if not out.requires_grad:
             return
         recipe = _Recipe(fn, inputs, out)
-        key = _key(out)
-        for slot in slots:
-            # Only saves of the final value (an in-place op's input saved before it changed is left alone).
-            if slot.tensor is not None and slot.version == out._version and _key(slot.tensor) == key:
+        key, node = _key(out), out.grad_fn
+        for slot, saved_node in slots:
+            # Only saves of the final value (an in-place op's input, saved before the op gave it a new node, is left
+            # alone).
+            if slot.tensor is not None and saved_node is node and _key(slot.tensor) == key:
                 slot.tensor, slot.recipe = None, recipe
-        self._marked[key] = (weakref.ref(out), out._version, recipe)
+        self._marked[key] = (weakref.ref(out), node, recipe)
 
     def _pack(self, t: Tensor) -> _Slot:
         slot = _Slot(t)
         entry = self._marked.get(_key(t))
-        # The marked tensor must still be alive (else its memory may now hold another tensor) and unchanged.
-        if entry is not None and entry[0]() is not None and entry[1] == t._version:
+        # The marked tensor must still be alive (else its memory may now hold another tensor) and unchanged (the same
+        # autograd node: an in-place op would have replaced it).
+        if entry is not None and entry[0]() is not None and t.grad_fn is entry[1]:
             slot.tensor, slot.recipe = None, entry[2]
         elif self._collecting:
-            self._slots.append(slot)
+            self._slots.append((slot, t.grad_fn))
         return slot
 
     @staticmethod
