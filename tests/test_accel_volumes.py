@@ -266,10 +266,10 @@ def test_bf16_mode_runs_and_stays_close() -> None:
     bf16.load_state_dict(fp32.state_dict())
     imgs = torch.randn(1, 4, 1, 32, 40)
     grids = grids_with_edge_cases()
-    from romnistereo.accel.registry import _native_bf16_cpu
+    from romnistereo.accel import native_bf16_cpu
 
     accelerate(fp32, "auto")
-    with pytest.warns(RuntimeWarning, match="bf16") if not _native_bf16_cpu() else contextlib.nullcontext():
+    with pytest.warns(RuntimeWarning, match="bf16") if not native_bf16_cpu() else contextlib.nullcontext():
         accelerate(bf16, "auto")
     with torch.no_grad():
         a = fp32(imgs, grids, test_mode=True)

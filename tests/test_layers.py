@@ -193,3 +193,73 @@ def test_lower_layers_load_without_the_higher_ones(module: str) -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=REPO)
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.strip() == "", f"importing {module} loaded {out.stdout.strip()}"
+
+
+#: Tensor attributes that are torch internals (the version counter, the storage's base) rather than API.
+PRIVATE_TENSOR_ATTRS = frozenset({"_version", "_base", "_cdata"})
+
+
+def private_torch_uses(path: Path) -> list[tuple[int, str]]:
+    """(line, name) of every private torch name that ``path`` reaches: ``torch._x`` at any depth
+    (``torch.nn._x``), ``from torch._x import ...`` / ``import torch._x``, and a tensor's private attributes."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    found: list[tuple[int, str]] = []
+
+    def dotted(node: ast.expr) -> list[str] | None:
+        parts: list[str] = []
+        while isinstance(node, ast.Attribute):
+            parts.append(node.attr)
+            node = node.value
+        if isinstance(node, ast.Name):
+            return [node.id, *reversed(parts)]
+        return None
+
+    def private(parts: list[str]) -> bool:
+        return any(p.startswith("_") and not p.startswith("__") for p in parts[1:])
+
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute):
+            parts = dotted(node)
+            # The innermost private name of a chain only (torch.nn._reduction, not also torch.nn._reduction.get_enum).
+            if parts and parts[0] == "torch" and private(parts) and not private(parts[:-1]):
+                found.append((node.lineno, ".".join(parts)))
+            elif node.attr in PRIVATE_TENSOR_ATTRS:
+                found.append((node.lineno, f"<tensor>.{node.attr}"))
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            parts = node.module.split(".")
+            if parts[0] == "torch" and private(parts):
+                found.append((node.lineno, node.module))
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                parts = alias.name.split(".")
+                if parts[0] == "torch" and private(parts):
+                    found.append((node.lineno, alias.name))
+    return found
+
+
+def test_the_private_api_scanner_sees_every_form(tmp_path: Path) -> None:
+    code = tmp_path / "m.py"
+    code.write_text(
+        "import torch\nimport torch._dynamo\nfrom torch._C import _x\nfrom torch.nn import functional\n"
+        "a = torch._nnpack_available()\nb = torch.nn._reduction.get_enum\nc = x._version\n"
+        "d = torch.nn.functional.conv2d\ne = torch.__version__\n")
+    assert sorted(private_torch_uses(code)) == [(2, "torch._dynamo"), (3, "torch._C"), (5, "torch._nnpack_available"),
+                                        (6, "torch.nn._reduction"), (7, "<tensor>._version")]
+
+
+#: Private torch names allowed outside accel/, each with why: (file under src/romnistereo, name).
+PRIVATE_OUTSIDE_ACCEL = {
+    # romni-bench's op counter: a dispatch mode is torch's only per-aten-op hook (FlopCounterMode is built on it);
+    # a measuring tool, never on a training or inference path.
+    ("benchmarking/instrument.py", "torch.utils._python_dispatch"),
+}
+
+
+def test_private_torch_apis_stay_inside_accel() -> None:
+    """Only the accelerations (behind their version checks) touch torch internals: the network, training and the
+    apps use public API only, so a torch upgrade can break nothing but an acceleration, which falls back."""
+    outside = [(f"{p.relative_to(REPO)}:{line}", name) for p in sorted(SRC.rglob("*.py"))
+               if "accel" not in p.relative_to(SRC).parts for line, name in private_torch_uses(p)
+               if (p.relative_to(SRC).as_posix(), name) not in PRIVATE_OUTSIDE_ACCEL]
+    assert not outside, "private torch API outside src/romnistereo/accel/:\n" + "\n".join(
+        f"{where}: {name}" for where, name in outside)

@@ -7,6 +7,13 @@
 supports the device and dtype. The network's code in :mod:`romnistereo.model` never imports this package.
 """
 
-from romnistereo.accel.registry import BACKENDS, Acceleration, accelerate, applied_accelerations, registered
+from romnistereo.accel.registry import (
+    BACKENDS,
+    Acceleration,
+    accelerate,
+    applied_accelerations,
+    native_bf16_cpu,
+    registered,
+)
 
-__all__ = ["BACKENDS", "Acceleration", "accelerate", "applied_accelerations", "registered"]
+__all__ = ["BACKENDS", "Acceleration", "accelerate", "applied_accelerations", "native_bf16_cpu", "registered"]

@@ -33,6 +33,7 @@ import functools
 import re
 import threading
 import warnings
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -238,6 +239,11 @@ def cpu_float32_allowed(x: Tensor, weight: Tensor) -> bool:
 
 def _fast_allowed(x: Tensor, weight: Tensor) -> bool:
     return cpu_float32_allowed(x, weight) and x.shape[0] * x.shape[-1] * x.shape[-2] >= MIN_PIXELS
+
+
+def nnpack_op() -> Any:
+    """The aten op behind the Winograd convs (for tools that count its FLOPs, e.g. romni-bench)."""
+    return torch.ops.aten._nnpack_spatial_convolution
 
 
 def _nnpack(x: Tensor, weight: Tensor, bias: Tensor | None, padding: tuple[int, int]) -> Tensor:

@@ -119,7 +119,7 @@ def accelerate(model: nn.Module, backend: str = "auto", device: torch.device | s
         if acc is not None and (acc.applies is None or acc.applies(module, model)):
             module.__class__ = acc.replacement
             applied.add(acc.name)
-    if getattr(model, "precision", None) == "bf16" and device.type == "cpu" and not _native_bf16_cpu():
+    if getattr(model, "precision", None) == "bf16" and device.type == "cpu" and not native_bf16_cpu():
         warnings.warn("precision='bf16' on a CPU without native bf16 units (AVX512-BF16/AMX): oneDNN emulates it and "
                       "it is much slower than fp32 here", RuntimeWarning, stacklevel=2)
     return sorted(applied)
@@ -131,7 +131,7 @@ def applied_accelerations(model: nn.Module) -> list[str]:
     return sorted({names[type(m)] for m in model.modules() if type(m) in names})
 
 
-def _native_bf16_cpu() -> bool:
+def native_bf16_cpu() -> bool:
     """Whether this CPU has bf16 units oneDNN uses (a private torch query; False where this torch lacks it)."""
     query = getattr(getattr(torch.ops, "mkldnn", None), "_is_mkldnn_bf16_supported", None)
     try:
@@ -140,4 +140,4 @@ def _native_bf16_cpu() -> bool:
         return False
 
 
-__all__ = ["BACKENDS", "Acceleration", "accelerate", "applied_accelerations", "registered"]
+__all__ = ["BACKENDS", "Acceleration", "accelerate", "applied_accelerations", "native_bf16_cpu", "registered"]

@@ -120,13 +120,24 @@ def _nnpack_flop(x_shape: Any, w_shape: Any, *args: Any, out_shape: Any = None, 
     return conv_flop_count(list(x_shape), list(w_shape), list(out_shape), transposed=False)
 
 
+def _tensors(tree: Any) -> Iterator[Any]:
+    """The leaves of an op's (args, kwargs, out): nested tuples, lists and dicts."""
+    if isinstance(tree, tuple | list):
+        for item in tree:
+            yield from _tensors(item)
+    elif isinstance(tree, dict):
+        for item in tree.values():
+            yield from _tensors(item)
+    else:
+        yield tree
+
+
 def _tensor_bytes(tree: Any) -> int:
     import torch
-    from torch.utils._pytree import tree_leaves
 
     seen: set[int] = set()
     total = 0
-    for t in tree_leaves(tree):
+    for t in _tensors(tree):
         if isinstance(t, torch.Tensor) and not t.is_sparse and t.layout == torch.strided and id(t) not in seen:
             seen.add(id(t))
             total += t.numel() * t.element_size()
@@ -139,12 +150,13 @@ def count_stage_ops(fn: Callable[[], Any]) -> tuple[dict[str, float], dict[str, 
     run of ``fn``. An op counts toward every stage whose range it is in. Slow: every op goes through Python."""
     import torch
     from torch.profiler import ProfilerActivity, profile, record_function
-    from torch.utils._python_dispatch import TorchDispatchMode
+    from torch.utils._python_dispatch import TorchDispatchMode  # the one op-level hook torch has
     from torch.utils.flop_counter import FlopCounterMode
 
+    from romnistereo.accel.fastconv import nnpack_op
+
     per_op: dict[int, tuple[int, int]] = {}
-    flop_mode = FlopCounterMode(display=False,
-                                custom_mapping={torch.ops.aten._nnpack_spatial_convolution: _nnpack_flop})
+    flop_mode = FlopCounterMode(display=False, custom_mapping={nnpack_op(): _nnpack_flop})
 
     class _PerOp(TorchDispatchMode):
         # Each op in a range of its own, so that the profiler's tree says which stages it ran in.
@@ -220,6 +232,8 @@ def measure_rates() -> dict[str, float]:
     import torch
     import torch.nn.functional as F
 
+    from romnistereo.accel import fastconv
+
     x = torch.randn(1, 128, 80, 320)
     w = torch.randn(127, 128, 3, 3)
     flops = 2 * 128 * 127 * 9 * 80 * 320
@@ -236,12 +250,9 @@ def measure_rates() -> dict[str, float]:
     rates: dict[str, float] = {}
     with torch.no_grad():
         rates["conv_gflops"] = flops / best(lambda: F.conv2d(x, w, padding=1)) / 1e9
-        try:
-            torch._nnpack_available()
-            rates["winograd_gflops"] = flops / best(lambda: torch._nnpack_spatial_convolution(x, w, None, [1, 1],
-                                                                                               [1, 1])) / 1e9
-        except Exception:  # noqa: BLE001
-            pass
+        # NNPACK through the acceleration's own guarded entry (its private bindings stay inside accel/).
+        if fastconv.would_use_winograd(x, w):
+            rates["winograd_gflops"] = flops / best(lambda: fastconv.conv2d(x, w, None, 1)) / 1e9
         big = torch.empty(64 << 20)
         big.fill_(1.0)
         rates["copy_gbps"] = 2 * big.numel() * 4 / best(lambda: big.clone(), 3) / 1e9

@@ -14,12 +14,9 @@ TABLE_COLUMNS = ("case", "backend", "ours_s", "ref_s", "ratio", "ours_peak_mb", 
 
 def native_bf16() -> bool:
     """Whether oneDNN has bf16 units here (AVX512-BF16 / AMX); without them it emulates bf16, very slowly."""
-    import torch
+    from romnistereo.accel import native_bf16_cpu
 
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except Exception:  # noqa: BLE001
-        return False
+    return native_bf16_cpu()
 
 
 def _cpu_capability() -> str:
