@@ -307,14 +307,16 @@ def test_finetune_effect_by_hand(tmp_path: Path) -> None:
 
 
 def test_stage_budgets_in_steps_are_no_config_warning(tmp_path: Path) -> None:
-    """The synthetic profile's stages differ in trainer.max_steps as the paper's differ in epochs: no warning."""
+    """The synthetic profile's stages differ in trainer.max_steps and module.pct_start as the paper's differ in
+    epochs: no warning."""
     import yaml
 
-    for stage, steps in (("pretrain", 1800), ("finetune", 500)):
+    for stage, steps, warmup in (("pretrain", 2000, 0.05), ("finetune", 500, 0.01)):
         run = make_run(tmp_path, f"main_table_{stage}_C4/multirun/t/0", channels=4, stage=stage, group="main_table",
                        metrics={"omnihouse": {m: 5.0 for m in METRICS}})
         config = yaml.safe_load((run / "config.yaml").read_text())
         config["trainer"]["max_steps"] = steps
+        config.setdefault("module", {})["pct_start"] = warmup
         (run / "config.yaml").write_text(yaml.safe_dump(config))
     main_table = {t.name: t for t in build_tables(collect([tmp_path]))}["main"]
-    assert not [w for w in main_table.warnings if "max_steps" in w], main_table.warnings
+    assert not [w for w in main_table.warnings if "max_steps" in w or "pct_start" in w], main_table.warnings

@@ -3,9 +3,8 @@
 # cloudy, sunset; rendered once into ${paths.cache_dir}/synthetic and reused): `profile=synthetic`.
 # The preset names are the real datasets' names, so a sweep's data.train_sets / data.test_sets carry over; the
 # schedule is set per stage in steps. Sized so that the ablation sweep (5 variants x 3 seeds) ends on 2 CPU cores
-# within 90 minutes (about 64); at this budget whether a run starts to match still depends on its seed
-# (sweeps/README.md, "What the synthetic ablation found"). The measurements behind each choice: BENCHMARKS.md,
-# "Synthetic ablation budget".
+# within 90 minutes (sweeps/README.md, "How long" and "What the synthetic ablation found"). The measurements behind
+# each choice: BENCHMARKS.md, "Synthetic ablation budget".
 defaults:
   - override /data: synthetic_main   # 1/8 of the urban rig: 96x100 fisheyes -> 32x128 panorama, N = 32
   - override /trainer: cpu
@@ -18,8 +17,15 @@ profile:
   # Training steps and train sets per stage (a run without a stage takes the pretrain values). A sweep's own
   # data.train_sets wins over these (the sweep file is merged last).
   steps:
-    pretrain: 1800
+    pretrain: 2000
     finetune: 500
+  # The one-cycle's warm-up fraction per stage (of schedule_steps: 350 steps when pretraining). With the paper's 1 %
+  # (70 steps to the peak) some seeds saturate the ConvGRU's gates within those steps (pre-activations ~100, no
+  # gradient reaches the GRU or anything before it) and stay at the constant predictor for the whole run; with
+  # 350 steps the same seeds start to match. A fine-tune starts from a trained network and keeps the paper's.
+  pct_start:
+    pretrain: 0.05
+    finetune: 0.01
   train_sets:
     pretrain: [omnithings]
     finetune: [omnihouse, sunny]
@@ -34,6 +40,7 @@ module:
   # run stops; annealed over the run's own length the same steps learn far less.
   lr: 1.4e-3
   schedule_steps: 7000
+  pct_start: ${oc.select:profile.pct_start.${oc.select:stage,pretrain},${profile.pct_start.pretrain}}
 trainer:
   max_epochs: -1
   max_steps: ${oc.select:profile.steps.${oc.select:stage,pretrain},${profile.steps.pretrain}}

@@ -46,8 +46,9 @@ IGNORED_KEYS = ("variant", "model.base_channel", "stage", "seed", "data.seed", "
                 "logger.wandb.name", "logger.wandb.tags", "logger.wandb.group", "logger.wandb.job_type")
 #: ... and what a variant implies (ablation table).
 VARIANT_KEYS = ("model.volume_generator", "model.context")
-#: ... and what the stage implies (main table: pretrain on OmniThings 30 epochs vs finetune on OmniHouse+Sunny 15).
-STAGE_KEYS = ("data.train_sets", "data.val_mode", "trainer.max_epochs", "trainer.max_steps")
+#: ... and what the stage implies (main table: pretrain on OmniThings 30 epochs vs finetune on OmniHouse+Sunny 15;
+#: the synthetic profile sets each stage's steps and warm-up).
+STAGE_KEYS = ("data.train_sets", "data.val_mode", "trainer.max_epochs", "trainer.max_steps", "module.pct_start")
 
 
 @dataclass(frozen=True)
