@@ -48,12 +48,17 @@ def test_each_deviation_is_named() -> None:
     short = recipe_record(_cfg("experiment=pretrain", "precision=fp16-mixed", "trainer.max_steps=300",
                                "module.schedule_steps=7000"), _DataModule([]), "pretrain")
     assert short["deviations"] == ["epochs", "schedule"] and short["epochs"]["run_steps"] == 300
+    # Another peak rate or warm-up than the paper's AdamW one-cycle (5e-4, 1 %).
+    for override in ("module.lr=1.4e-3", "module.pct_start=0.05"):
+        other = recipe_record(_cfg("experiment=pretrain", "precision=fp16-mixed", override), _DataModule([]),
+                              "pretrain")
+        assert other["deviations"] == ["optimiser"], override
 
 
 def test_the_main_job_is_no_paper_run() -> None:
     record = recipe_record(_cfg(), _DataModule(["data"]), "main")
     assert record["paper"] is False and record["paper_experiment"] is False
-    assert record["deviations"] == ["experiment", "data", "epochs", "iterations", "precision"]
+    assert record["deviations"] == ["experiment", "data", "epochs", "optimiser", "iterations", "precision"]
 
 
 def test_every_run_records_it(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:

@@ -12,12 +12,15 @@ The record, for the report to read::
 Deviation names: ``experiment`` (no paper experiment was named), the datamodule's own (``recipe_deviations()``:
 ``data``, ``validation frames``, ``grids``; a datamodule without that method counts as ``data``), ``epochs``
 (``trainer.max_epochs`` against the paper's, or a step or time limit), ``schedule`` (``module.schedule_steps``: a
-one-cycle not laid out over the run), ``iterations`` (``module.train_iters`` / ``eval_iters`` against
-12 / 12) and ``precision`` (against the official fp16 autocast with a gradient scaler, ``precision=fp16-mixed``).
+one-cycle not laid out over the run), ``optimiser`` (``module.lr``, ``weight_decay``, ``eps`` or ``pct_start``
+against the paper's AdamW and one-cycle: 5e-4, 1e-5, 1e-8, 1 %), ``iterations`` (``module.train_iters`` /
+``eval_iters`` against 12 / 12) and ``precision`` (against the official fp16 autocast with a gradient scaler,
+``precision=fp16-mixed``).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from omegaconf import DictConfig
@@ -30,6 +33,10 @@ PAPER_RECIPES: dict[str, dict[str, Any]] = {
     "finetune": {"epochs": 15, "official_readme_epochs": 16, "train_iters": 12, "eval_iters": 12,
                  "precision": OFFICIAL_PRECISION},
 }
+
+
+#: The paper's optimiser and schedule (AdamW, one-cycle peak and warm-up fraction), as the module's keys.
+PAPER_OPTIMISER: dict[str, float] = {"lr": 5e-4, "weight_decay": 1e-5, "eps": 1e-8, "pct_start": 0.01}
 
 
 def data_deviations(datamodule: object) -> list[str]:
@@ -55,6 +62,9 @@ def recipe_record(cfg: DictConfig, datamodule: object, experiment: str | None) -
         deviations.append("epochs")
     if cfg.module.get("schedule_steps") is not None:
         deviations.append("schedule")
+    if any(not math.isclose(float(cfg.module.get(key, paper_value)), paper_value, rel_tol=1e-9)
+           for key, paper_value in PAPER_OPTIMISER.items()):
+        deviations.append("optimiser")
     if (int(cfg.module.train_iters), int(cfg.module.eval_iters)) != (paper["train_iters"], paper["eval_iters"]):
         deviations.append("iterations")
     if str(cfg.get("precision") or "fp32") != paper["precision"]:
