@@ -17,6 +17,9 @@ model:
 module:
   # For this budget: a lower rate starts to match too late in the 6.5 minutes, a much higher one may never.
   lr: 1.4e-3
+  # Reached over ~345 steps: over the paper's 1 % (~70 steps) some seeds saturate the ConvGRU's gates and never
+  # learn (BENCHMARKS.md, "Synthetic ablation budget").
+  pct_start: 0.05
 # The CPU main job: a step lasts a fraction of a second, so its crash-safe save comes more often.
 checkpoint_every_n_steps: 50
 trainer:
