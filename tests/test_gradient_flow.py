@@ -28,11 +28,12 @@ def test_saturated_gates_show_as_large_preactivations_and_no_gradient(
         script: ModuleType, tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
     cfg = compose_tiny_train(tiny_dataset().parent, tmp_path / "run", "trainer.max_steps=2", "test=false")
     run_dir = train_app.run(cfg)
-    # The same network with the gates' weights 1000x: every sigmoid / tanh saturates.
+    # The same network with every gate's bias at 1e4: each sigmoid / tanh is saturated at every pixel, whatever
+    # its input (scaling the weights instead leaves the pixels whose input is near zero unsaturated).
     ckpt = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
     for key in list(ckpt["state_dict"]):
-        if ".update_block.gru.conv" in key and key.endswith("weight"):
-            ckpt["state_dict"][key] = ckpt["state_dict"][key] * 1000.0
+        if ".update_block.gru.conv" in key and key.endswith("bias"):
+            ckpt["state_dict"][key] = torch.full_like(ckpt["state_dict"][key], 1e4)
     torch.save(ckpt, run_dir / "checkpoints" / "saturated.ckpt")
 
     healthy = script.measure(run_dir, "last", 1, None)
