@@ -33,19 +33,16 @@ def component(name: str) -> str:
 def measure(run_dir: Path, checkpoint: str, batches: int, cache_dir: str | None) -> dict[str, dict[str, float]]:
     """Gradient L2 norm per component (summed over ``batches`` batches' gradients, one backward each) and mean
     |pre-activation| of each ConvGRU gate (over every iteration of the batches)."""
+    path = run_dir / "checkpoints" / f"{checkpoint}.ckpt"
+    if not path.is_file():
+        raise SystemExit(f"{path}: no such checkpoint (--checkpoint names a file of {path.parent} without .ckpt)")
     register_resolvers()
     cfg = OmegaConf.load(run_dir / "config.yaml")
     if cache_dir is not None:
         cfg.paths.cache_dir = cache_dir
     datamodule = instantiate(cfg.data)
     datamodule.setup("fit")
-    spec = {"equirect_size": list(datamodule.equirect_size), "num_invdepth": datamodule.num_invdepth,
-            "phi_deg": datamodule.phi_deg, "use_rgb": datamodule.use_rgb}
-    module = RomniStereoModule(net=cfg.model, data_spec=spec, **cfg.module)
-    path = run_dir / "checkpoints" / f"{checkpoint}.ckpt"
-    if not path.is_file():
-        raise SystemExit(f"{path}: no such checkpoint (--checkpoint names a file of {path.parent} without .ckpt)")
-    module.load_state_dict(torch.load(path, map_location="cpu", weights_only=False)["state_dict"])
+    module = RomniStereoModule.load_from_checkpoint(path, map_location="cpu")
     module.set_sweep_grids(datamodule.sweep_grids())
     module.train()
 

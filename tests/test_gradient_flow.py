@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
@@ -11,17 +10,12 @@ import pytest
 import torch
 
 from romnistereo.apps import train as train_app
-from conftest import compose_tiny_train
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "gradient_flow.py"
+from conftest import compose_tiny_train, load_benchmark
 
 
 @pytest.fixture(scope="module")
 def script() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("gradient_flow", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("gradient_flow")
 
 
 def test_saturated_gates_show_as_large_preactivations_and_no_gradient(
