@@ -18,14 +18,11 @@ import json
 from pathlib import Path
 
 import torch
-from hydra.utils import instantiate
-from omegaconf import OmegaConf
 from torch import Tensor
 
-from romnistereo.apps.common import register_resolvers
+from romnistereo.apps.runs import load_run
 from romnistereo.model.generators import AllWeighting, Interleaving, OppositeAdaptive, VolumeGenerator
 from romnistereo.model.sweep import spherical_sweep
-from romnistereo.training.module import RomniStereoModule
 
 CAMERAS = ("front", "right", "back", "left")
 
@@ -77,21 +74,12 @@ def weight_statistics(w_ref: Tensor, w_tgt: Tensor, visible: Tensor) -> dict[str
 def measure(run_dir: Path, checkpoint: str, frames: int, cache_dir: str | None) -> dict[str, dict[str, object]]:
     """:func:`weight_statistics` per test set of the run, over its first ``frames`` test frames (each frame's
     statistics averaged)."""
-    path = run_dir / "checkpoints" / f"{checkpoint}.ckpt"
-    if not path.is_file():
-        raise SystemExit(f"{path}: no such checkpoint (--checkpoint names a file of {path.parent} without .ckpt)")
-    register_resolvers()
-    cfg = OmegaConf.load(run_dir / "config.yaml")
-    if cache_dir is not None:
-        cfg.paths.cache_dir = cache_dir
-    datamodule = instantiate(cfg.data)
-    datamodule.setup("test")
-    module = RomniStereoModule.load_from_checkpoint(path, map_location="cpu")
+    module, datamodule = load_run(run_dir, checkpoint, cache_dir, "test")
     module.eval()
-    net, grids = module.net, datamodule.sweep_grids()
+    net = module.net
     results: dict[str, dict[str, object]] = {}
     for name, loader in zip(datamodule.test_sets, datamodule.test_dataloader()):
-        grid = grids[name]
+        grid = module.grids_for(name)
         visible = (grid > -1.5).all(-1)  # the sweep marks points outside a camera's FoV with -2
         per_frame: list[dict[str, object]] = []
         with torch.no_grad():

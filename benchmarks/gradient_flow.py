@@ -16,11 +16,8 @@ from collections import defaultdict
 from pathlib import Path
 
 import torch
-from hydra.utils import instantiate
-from omegaconf import OmegaConf
 
-from romnistereo.apps.common import register_resolvers
-from romnistereo.training.module import RomniStereoModule
+from romnistereo.apps.runs import load_run
 
 GATES = ("convz", "convr", "convq")
 
@@ -33,17 +30,7 @@ def component(name: str) -> str:
 def measure(run_dir: Path, checkpoint: str, batches: int, cache_dir: str | None) -> dict[str, dict[str, float]]:
     """Gradient L2 norm per component (summed over ``batches`` batches' gradients, one backward each) and mean
     |pre-activation| of each ConvGRU gate (over every iteration of the batches)."""
-    path = run_dir / "checkpoints" / f"{checkpoint}.ckpt"
-    if not path.is_file():
-        raise SystemExit(f"{path}: no such checkpoint (--checkpoint names a file of {path.parent} without .ckpt)")
-    register_resolvers()
-    cfg = OmegaConf.load(run_dir / "config.yaml")
-    if cache_dir is not None:
-        cfg.paths.cache_dir = cache_dir
-    datamodule = instantiate(cfg.data)
-    datamodule.setup("fit")
-    module = RomniStereoModule.load_from_checkpoint(path, map_location="cpu")
-    module.set_sweep_grids(datamodule.sweep_grids())
+    module, datamodule = load_run(run_dir, checkpoint, cache_dir, "fit")
     module.train()
 
     gates: dict[str, list[float]] = defaultdict(list)
