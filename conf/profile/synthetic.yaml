@@ -9,8 +9,8 @@ defaults:
   - override /data: synthetic_main   # 1/8 of the urban rig: 96x100 fisheyes -> 32x128 panorama, N = 32
   - override /trainer: cpu
   - override /logger: wandb          # CSV + wandb offline files in every run folder
-  # A sweep's jobs side by side, one per CPU: at this size a step is mostly per-operator overhead that a second
-  # thread does not share, so two one-thread jobs do about twice the work of one two-thread job.
+  # A sweep's jobs side by side, one per CPU: at this size a second thread speeds a step up little, so two
+  # one-thread jobs do about twice the work of one two-thread job.
   - override /hydra/launcher: cpu_parallel
 profile:
   name: synthetic
@@ -35,6 +35,9 @@ data:
   num_workers: 0               # one process per job: loading a 1/8-size frame is a few % of a step
 model:
   iters: 6                     # train and test: at 12 iterations half the steps fit (recorded as a deviation)
+  # Keep every activation: at 1/8 size a step holds a few hundred MB either way, and recomputing the extractor in
+  # the backward pass costs time for memory nothing needs here. The same gradients, bit for bit.
+  recompute: none
 module:
   # A high, nearly constant rate: the one-cycle is laid out over 7000 steps, so it is still near its peak when the
   # run stops; annealed over the run's own length the same steps learn far less.
