@@ -1,8 +1,8 @@
 """The training step of a ``romni-train`` run at its own size: seconds a step (median and minimum over ``--steps``
 after ``--warmup``), the losses (the same to every digit for every ``--recompute`` level), and with ``--profile N``
-the N operators (per input shape) that take the most time. One process, the run's data and weights, the Lightning module's own
-training step, gradient clipping and AdamW; nothing else of the trainer. BENCHMARKS.md, "Synthetic ablation
-budget", has what this measured.
+the N operators (per input shape) that take the most time. One process, the run's data and weights, the Lightning
+module's own training step, gradient clipping and AdamW; nothing else of the trainer. BENCHMARKS.md, "Synthetic
+ablation budget", has what this measured.
 
     python benchmarks/train_step.py RUN_DIR [--checkpoint last] [--steps 20] [--warmup 3] [--recompute none]
         [--backend auto] [--compile] [--threads 1] [--profile 20] [--cache-dir DIR]
@@ -11,6 +11,7 @@ budget", has what this measured.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import statistics
 import time
@@ -22,9 +23,8 @@ from omegaconf import OmegaConf
 from torch.profiler import ProfilerActivity, profile
 
 from romnistereo.apps.runs import load_run
+from romnistereo.model.romnistereo import RECOMPUTE_LEVELS
 from romnistereo.training.lineage import RUN_CONFIG
-
-RECOMPUTE_LEVELS = ("none", "light", "cheap", "all")
 
 
 def measure(run_dir: Path, checkpoint: str = "last", steps: int = 20, warmup: int = 3, recompute: str | None = None,
@@ -45,8 +45,8 @@ def measure(run_dir: Path, checkpoint: str = "last", steps: int = 20, warmup: in
         module.net.compile()
     clip = OmegaConf.load(run_dir / RUN_CONFIG).trainer.get("gradient_clip_val")
     optimizer = torch.optim.AdamW(module.parameters(), lr=1e-5)
-    loader = iter(datamodule.train_dataloader())
-    batches = [next(loader) for _ in range(min(4, len(datamodule.train_dataloader())))]
+    loader = datamodule.train_dataloader()
+    batches = [batch for batch, _ in zip(loader, range(4))]
 
     def step(index: int) -> float:
         loss = module.training_step(batches[index % len(batches)], index)
@@ -59,7 +59,8 @@ def measure(run_dir: Path, checkpoint: str = "last", steps: int = 20, warmup: in
 
     losses = [step(i) for i in range(warmup)]
     times: list[float] = []
-    with profile(activities=[ProfilerActivity.CPU], record_shapes=True) if profile_rows else _Nothing() as prof:
+    timed = profile(activities=[ProfilerActivity.CPU], record_shapes=True) if profile_rows else contextlib.nullcontext()
+    with timed as prof:
         for i in range(warmup, warmup + steps):
             start = time.perf_counter()
             losses.append(step(i))
@@ -72,14 +73,6 @@ def measure(run_dir: Path, checkpoint: str = "last", steps: int = 20, warmup: in
         result["profile"] = prof.key_averages(group_by_input_shape=True).table(
             sort_by="self_cpu_time_total", row_limit=profile_rows, max_shapes_column_width=80)
     return result
-
-
-class _Nothing:
-    def __enter__(self) -> None:
-        return None
-
-    def __exit__(self, *args: object) -> None:
-        return None
 
 
 def main() -> None:
