@@ -59,7 +59,7 @@ def resolved(cfg: DictConfig, key: str) -> Any:
 PROFILES = {
     # profile -> (data module, pretrain (epochs, steps), finetune (epochs, steps), trainer accelerator, iterations)
     "real": ("OmniMVSDataModule", (30, -1), (15, -1), "gpu", 12),
-    "synthetic": ("SyntheticDataModule", (-1, 2000), (-1, 500), "cpu", 6),
+    "synthetic": ("SyntheticDataModule", (-1, 1600), (-1, 500), "cpu", 6),
 }
 
 
@@ -140,7 +140,7 @@ def test_synthetic_profile_alone_follows_the_stage() -> None:
         fine = compose("train", overrides=["experiment=finetune", "profile=synthetic"])
         plain = compose("train", overrides=["profile=synthetic"])
     assert list(fine.data.train_sets) == ["omnihouse", "sunny"] and _schedule(fine) == (-1, 500)
-    assert list(plain.data.train_sets) == ["omnithings"] and _schedule(plain) == (-1, 2000)
+    assert list(plain.data.train_sets) == ["omnithings"] and _schedule(plain) == (-1, 1600)
     # The pretrain's longer warm-up (the ConvGRU saturates under the paper's 1 % at this rate); a fine-tune's is the
     # paper's.
     assert resolved(plain, "module.pct_start") == 0.05 and resolved(fine, "module.pct_start") == 0.01

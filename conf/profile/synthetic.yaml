@@ -15,9 +15,11 @@ defaults:
 profile:
   name: synthetic
   # Training steps and train sets per stage (a run without a stage takes the pretrain values). A sweep's own
-  # data.train_sets wins over these (the sweep file is merged last).
+  # data.train_sets wins over these (the sweep file is merged last). 1600 pretrain steps: the ablation's 15 jobs
+  # then fit in 90 minutes on 2 cores, and on the epoch checkpoints of 2000-step runs every variant's mean test
+  # error at ~1600 steps is within 0.05x the constant predictor's of its error at 2000.
   steps:
-    pretrain: 2000
+    pretrain: 1600
     finetune: 500
   # The one-cycle's warm-up fraction per stage (of schedule_steps: 350 steps when pretraining). With the paper's 1 %
   # (70 steps to the peak) some seeds saturate the ConvGRU's gates within those steps (pre-activations ~100, no
