@@ -111,6 +111,29 @@ def test_grey_extractor_sums_input_channels() -> None:
         assert model.encoder(x3).shape == (2, 4, H_IMG // 2, W_IMG // 2)
 
 
+def test_centred_init_maps_a_constant_input_to_the_bias_and_changes_nothing_else() -> None:
+    torch.manual_seed(0)
+    default = UnaryExtractor(4)
+    torch.manual_seed(0)
+    centred = UnaryExtractor(4, centred_init=True)
+    last, plain = centred.layers[-1].conv, default.layers[-1].conv
+    # The same draw, less its mean per output channel; every other parameter as drawn.
+    torch.testing.assert_close(last.weight, plain.weight - plain.weight.mean(dim=(1, 2, 3), keepdim=True))
+    assert not torch.allclose(last.weight, plain.weight)
+    kernel = f"layers.{len(default.layers) - 1}.conv.weight"
+    drawn = dict(centred.named_parameters())
+    for name, value in default.named_parameters():
+        if name != kernel:
+            assert torch.equal(drawn[name], value), name
+    # A constant (non-negative) input, as the mean of the residual stream: away from the zero-padded border the
+    # centred kernel gives its bias alone, the default one an offset.
+    x = torch.full((1, 4, 9, 9), 2.5)
+    with torch.no_grad():
+        inner = centred.layers[-1](x)[0, :, 4, 4]
+        torch.testing.assert_close(inner, last.bias, atol=1e-5, rtol=0)
+        assert (default.layers[-1](x)[0, :, 4, 4] - plain.bias).abs().max() > 0.1
+
+
 def test_freeze_bn() -> None:
     model = RomniStereo(base_channel=4, num_invdepth=N_FULL).train()
     model.freeze_bn()

@@ -7,8 +7,10 @@ from pathlib import Path
 
 import yaml
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 
 from romnistereo.apps import train as train_app
+from romnistereo.training.network import build_network
 from romnistereo.training.recipe import recipe_record
 
 from conftest import CONF, TINY_N, compose_tiny_train
@@ -53,6 +55,13 @@ def test_each_deviation_is_named() -> None:
         other = recipe_record(_cfg("experiment=pretrain", "precision=fp16-mixed", override), _DataModule([]),
                               "pretrain")
         assert other["deviations"] == ["optimiser"], override
+    # The centred init of the extractor's last kernel, unless weights are loaded over it.
+    centred = recipe_record(_cfg("experiment=pretrain", "precision=fp16-mixed", "model.encoder_centred_init=true"),
+                            _DataModule([]), "pretrain")
+    assert centred["deviations"] == ["initialisation"]
+    loaded = recipe_record(_cfg("experiment=finetune", "precision=fp16-mixed", "model.encoder_centred_init=true",
+                                "init_from=/some/parent.ckpt"), _DataModule([]), "finetune")
+    assert loaded["deviations"] == []
 
 
 def test_the_main_job_is_no_paper_run() -> None:
@@ -69,3 +78,11 @@ def test_every_run_records_it(tiny_dataset: Callable[..., Path], tmp_path: Path)
     assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == ["epoch000.ckpt", "last.ckpt"]
     recipe = yaml.safe_load((run_dir / "config.yaml").read_text())["recipe"]
     assert recipe["paper"] is False and "data" in recipe["deviations"] and "epochs" in recipe["deviations"]
+
+
+def test_the_centred_init_is_reached_from_the_model_config() -> None:
+    cfg = _cfg("model.encoder_centred_init=true")
+    net, _ = build_network(OmegaConf.to_container(cfg.model, resolve=True))
+    assert net.encoder.layers[-1].conv.weight.mean(dim=(1, 2, 3)).abs().max() < 1e-6
+    default, _ = build_network(OmegaConf.to_container(_cfg().model, resolve=True))
+    assert default.encoder.layers[-1].conv.weight.mean(dim=(1, 2, 3)).abs().max() > 1e-3

@@ -13,6 +13,7 @@ _target_: romnistereo.model.RomniStereo
 base_channel: 4              # C: 4, 8, 32, 64 in the paper
 use_rgb: false
 encoder_downsample_twice: false
+encoder_centred_init: false   # true: the extractor's last kernel starts at zero mean per channel (not the official init)
 num_downsample: 1            # the recurrent estimate is at 1/2^k of the output panorama
 # N, inverse-depth samples of the full sweep; taken from the data config so that both always agree.
 num_invdepth: ${data.num_invdepth}  # N follows the data (192 in the paper)

@@ -6,6 +6,7 @@ published RomniStereo weights load into it unchanged (``encoder.layers.<i>.conv|
 
 from __future__ import annotations
 
+import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -55,9 +56,14 @@ class UnaryExtractor(nn.Module):
         use_rgb: if True the input has 3 channels; otherwise the input channels are summed into one grey
             channel first (as the official extractor does, which is a no-op for 1-channel input).
         downsample_twice: output at 1/4 instead of 1/2 of the input resolution.
+        centred_init: initialise the final conv's kernel to zero mean per output channel. The residual stream
+            it reads is non-negative (ReLU outputs and their sums), so a default kernel turns its mean into an
+            offset common to every feature, and every correlation starts as mostly that offset's square; a
+            centred kernel maps a constant input to the bias alone. Not the official init (PyTorch's default).
     """
 
-    def __init__(self, base_channel: int = 4, use_rgb: bool = False, downsample_twice: bool = False) -> None:
+    def __init__(self, base_channel: int = 4, use_rgb: bool = False, downsample_twice: bool = False,
+                 centred_init: bool = False) -> None:
         super().__init__()
         c = base_channel
         self.use_rgb = use_rgb
@@ -77,6 +83,10 @@ class UnaryExtractor(nn.Module):
             layers += [ConvBNReLU(c, c, 3, 1, d, dilation=d) for _ in range(2)]
         layers.append(ConvBNReLU(c, c, 3, 1, 1, bn=False, relu=False))
         self.layers = nn.ModuleList(layers)
+        if centred_init:
+            kernel = self.layers[-1].conv.weight
+            with torch.no_grad():
+                kernel.sub_(kernel.mean(dim=(1, 2, 3), keepdim=True))
 
     def forward(self, images: Tensor) -> Tensor:
         """images: [N, Cin, H, W] (N = batch x cameras; any intensity scale the data pipeline chose).

@@ -77,6 +77,8 @@ class RomniStereo(nn.Module):
             the GRU hidden state has 2C channels.
         use_rgb: the images have 3 channels (else grey: input channels are summed to one).
         encoder_downsample_twice: the extractor outputs 1/4 instead of 1/2 resolution features.
+        encoder_centred_init: initialise the extractor's final conv kernel to zero mean per output channel
+            (:class:`UnaryExtractor`'s ``centred_init``); weights loaded afterwards replace it.
         num_downsample: the estimate is at 1/2^num_downsample of the output resolution (1).
         num_invdepth: N, inverse-depth samples of the full sweep; test-mode output is clamped to [0, N-1].
         corr_levels: correlation pyramid levels (4).
@@ -117,6 +119,7 @@ class RomniStereo(nn.Module):
         base_channel: int = 4,
         use_rgb: bool = False,
         encoder_downsample_twice: bool = False,
+        encoder_centred_init: bool = False,
         num_downsample: int = 1,
         num_invdepth: int = 192,
         corr_levels: int = 4,
@@ -151,7 +154,7 @@ class RomniStereo(nn.Module):
         self.seam_padding = seam_padding
         hidden = 2 * base_channel
 
-        self.encoder = UnaryExtractor(base_channel, use_rgb, encoder_downsample_twice)
+        self.encoder = UnaryExtractor(base_channel, use_rgb, encoder_downsample_twice, encoder_centred_init)
         if volume_generator is None:
             volume_generator = OppositeAdaptive(base_channel, grid_embedding=True)
         elif not isinstance(volume_generator, nn.Module):

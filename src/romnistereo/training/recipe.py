@@ -14,8 +14,8 @@ Deviation names: ``experiment`` (no paper experiment was named), the datamodule'
 (``trainer.max_epochs`` against the paper's, or a step or time limit), ``schedule`` (``module.schedule_steps``: a
 one-cycle not laid out over the run), ``optimiser`` (``module.lr``, ``weight_decay``, ``eps`` or ``pct_start``
 against the paper's AdamW and one-cycle: 5e-4, 1e-5, 1e-8, 1 %), ``iterations`` (``module.train_iters`` /
-``eval_iters`` against 12 / 12) and ``precision`` (against the official fp16 autocast with a gradient scaler,
-``precision=fp16-mixed``).
+``eval_iters`` against 12 / 12), ``precision`` (against the official fp16 autocast with a gradient scaler,
+``precision=fp16-mixed``) and ``initialisation`` (``model.encoder_centred_init`` against PyTorch's default).
 """
 
 from __future__ import annotations
@@ -69,6 +69,8 @@ def recipe_record(cfg: DictConfig, datamodule: object, experiment: str | None) -
         deviations.append("iterations")
     if str(cfg.get("precision") or "fp32") != paper["precision"]:
         deviations.append("precision")
+    if cfg.get("model") is not None and cfg.model.get("encoder_centred_init") and not cfg.get("init_from"):
+        deviations.append("initialisation")
     record_epochs: dict[str, Any] = {"run": epochs, "paper": paper["epochs"]}
     if cfg.trainer.get("max_steps", -1) not in (-1, None):
         record_epochs["run_steps"] = int(cfg.trainer.max_steps)
