@@ -144,6 +144,8 @@ def test_synthetic_profile_alone_follows_the_stage() -> None:
     # The pretrain's longer warm-up (the ConvGRU saturates under the paper's 1 % at this rate); a fine-tune's is the
     # paper's.
     assert resolved(plain, "module.pct_start") == 0.05 and resolved(fine, "module.pct_start") == 0.01
+    # The centred init of the extractor's last kernel, for every stage of the profile.
+    assert plain.model.encoder_centred_init is True and fine.model.encoder_centred_init is True
 
 
 def _romni_train() -> list[str]:

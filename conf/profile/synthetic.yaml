@@ -40,6 +40,11 @@ model:
   # Keep every activation: at 1/8 size a step holds a few hundred MB either way, and recomputing the extractor in
   # the backward pass costs time for memory nothing needs here. The same gradients, bit for bit.
   recompute: none
+  # The extractor's last kernel starts at zero mean per output channel (recorded as the deviation
+  # `initialisation`). With PyTorch's default draw the features start with an offset common to every channel, every
+  # correlation starts positive, and all_weighting, whose two volumes start as nearly the same mix, learns least
+  # (measured at 1600 steps: BENCHMARKS.md, "Synthetic ablation budget").
+  encoder_centred_init: true
 module:
   # A high, nearly constant rate: the one-cycle is laid out over 7000 steps, so it is still near its peak when the
   # run stops; annealed over the run's own length the same steps learn far less.
