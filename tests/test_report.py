@@ -285,6 +285,13 @@ def test_only_run_folders_are_found(tmp_path: Path) -> None:
         find_run_dirs([tmp_path / "nope"])
 
 
+def test_run_folders_come_in_job_order(tmp_path: Path) -> None:
+    # A multirun's job folders are numbered: job 10 comes after job 2, not between 1 and 2.
+    sweep = tmp_path / "runs" / "multirun" / "2026-12-24_04-18-11"
+    runs = [make_run(sweep, str(job), "full", metrics=metrics_for(0.0)) for job in (10, 2, 0, 1)]
+    assert find_run_dirs([tmp_path / "runs"]) == [runs[i].resolve() for i in (2, 3, 1, 0)]
+
+
 def test_report_files_and_overwrite_refusal(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     make_ablation(tmp_path / "runs")
     make_main(tmp_path / "runs")

@@ -195,7 +195,13 @@ def find_run_dirs(paths: Iterable[str | os.PathLike]) -> list[Path]:
                 continue
             # Hidden folders (.hydra, caches) and wandb folders never hold runs.
             dirnames[:] = sorted(d for d in dirnames if not d.startswith(".") and d != "wandb")
-    return sorted(found)
+    return sorted(found, key=_natural_key)
+
+
+def _natural_key(path: Path) -> tuple[tuple[int, int | str], ...]:
+    """Sort key that orders a multirun's job folders 0, 1, 2, ..., 10 rather than 0, 1, 10, 2."""
+    return tuple((0, int(part)) if part.isdigit() else (1, part)
+                 for name in path.parts for part in re.split(r"(\d+)", name) if part)
 
 
 # -- reading one run -------------------------------------------------------------------------------------------
