@@ -2,7 +2,7 @@
 # One switch from the paper's real data to CPU-sized runs on the synthetic presets (omnithings, omnihouse, sunny,
 # cloudy, sunset; rendered once into ${paths.cache_dir}/synthetic and reused): `profile=synthetic`.
 # The preset names are the real datasets' names, so a sweep's data.train_sets / data.test_sets carry over; the
-# schedule is set per stage in steps. Sized for the ablation sweep (5 variants x 3 seeds) on 2 CPU cores in about
+# schedule is set per stage in steps. Sized for the ablation sweep (5 variants x 3 seeds) on 2 CPU cores within
 # 90 minutes (its measured time and results: sweeps/README.md, "How long" and "What the synthetic ablation
 # found"). The measurements behind each choice: BENCHMARKS.md, "Synthetic ablation budget".
 defaults:
