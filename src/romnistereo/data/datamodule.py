@@ -30,7 +30,7 @@ import torch
 from torch.utils.data import DataLoader, DistributedSampler, Sampler
 
 from romnistereo.data.loading import EpochSampler, FrameConcat, ResumableDataLoader, default_num_workers
-from romnistereo.data.omnimvs import OmniMVSDataset, OmniMVSOptions
+from romnistereo.data.omnimvs import OmniMVSDataset, OmniMVSOptions, check_dataset_root
 from romnistereo.data.splits import REAL_SPLITS, ValidationHoldout
 from romnistereo.data.transforms import AugmentOptions
 from romnistereo.geometry.sweep import default_cache_dir
@@ -148,6 +148,10 @@ class OmniMVSDataModule(L.LightningDataModule):
         self.cache_dir = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
         self.seed = seed
         self._sets: dict[str, list[OmniMVSDataset]] = {}
+        #: The training loader last made (whose position a checkpoint saves) and a checkpoint's position that the
+        #: next training loader starts from (see ``load_state_dict``).
+        self._train_loader: ResumableDataLoader | None = None
+        self._resume_point: dict[str, Any] | None = None
 
     # -- names -------------------------------------------------------------------------------------------------
 
@@ -218,6 +222,12 @@ class OmniMVSDataModule(L.LightningDataModule):
 
     def dataset_dir(self, name: str) -> Path:
         return self.root / name
+
+    def check_sources(self) -> None:
+        """Fail on a missing dataset folder or ``config.yaml`` before anything is built (a ``DataFileError`` that
+        names it)."""
+        for name in dict.fromkeys(self.train_sets + self.val_sets + self.test_sets):
+            check_dataset_root(self.dataset_dir(name))
 
     # -- datasets ----------------------------------------------------------------------------------------------
 
@@ -294,11 +304,16 @@ class OmniMVSDataModule(L.LightningDataModule):
         if kind == "train":
             sampler = EpochSampler(len(dataset), seed=self.seed, shuffle=True, rank=rank,  # type: ignore[arg-type]
                                    world_size=world)
-            return ResumableDataLoader(
+            loader = ResumableDataLoader(
                 dataset, batch_size=self.batch_size, sampler=sampler, num_workers=self.num_workers,
                 pin_memory=self.pin_memory, persistent_workers=self.num_workers > 0, collate_fn=collate,
                 drop_last=len(sampler) >= self.batch_size,
             )
+            if self._resume_point is not None:
+                loader.load_state_dict(self._resume_point)
+                self._resume_point = None
+            self._train_loader = loader
+            return loader
         sampler: Sampler[int] | None = None
         if world > 1:
             if kind == "test":
@@ -327,7 +342,20 @@ class OmniMVSDataModule(L.LightningDataModule):
         return [self._loader(ds, "test") for ds in self.datasets("test")]
 
     def state_dict(self) -> dict[str, Any]:
-        return {"root": str(self.root), "train_sets": self.train_sets, "test_sets": self.test_sets}
+        """What a checkpoint keeps of the data: the datasets and the training loader's resume point."""
+        state: dict[str, Any] = {"root": str(self.root), "train_sets": self.train_sets, "test_sets": self.test_sets}
+        if self._train_loader is not None:
+            state["train_loader"] = self._train_loader.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Take a checkpoint's resume point for the next training loader.
+
+        Lightning restores the DataModule before anything asks for a loader, but it builds the fit loop's training
+        loader early (to count the schedule's steps) and never loads the loader's own saved state into it after
+        that: the resume point goes in here, where the loader is made.
+        """
+        self._resume_point = dict(state["train_loader"]) if state.get("train_loader") else None
 
 
 class SyntheticRenderer(Protocol):
@@ -388,6 +416,9 @@ class SyntheticDataModule(OmniMVSDataModule):
         args = self._generator_args(name) | {"version": self.renderer.version}
         digest = hashlib.sha256(json.dumps(args, sort_keys=True).encode()).hexdigest()[:12]
         return self.root / f"{name}-{digest}"
+
+    def check_sources(self) -> None:
+        """Nothing to check: a missing preset is rendered (:meth:`prepare_data`)."""
 
     def prepare_data(self) -> None:
         """Render every missing preset (Lightning calls this on one process only)."""

@@ -5,17 +5,20 @@ from __future__ import annotations
 import logging
 import math
 import platform
+import random
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import lightning as L
+import numpy as np
 import torch
 from lightning.pytorch.utilities import rank_zero_warn
 from omegaconf import DictConfig, OmegaConf
 from torch import Tensor, nn
 
 from romnistereo.accel import accelerate
+from romnistereo.geometry import ConfigError
 from romnistereo.metrics import OmniMVSMetrics
 from romnistereo.model.loss import sequence_loss
 from romnistereo.training.network import build_network
@@ -53,11 +56,70 @@ def constant_prediction(gt: Tensor, valid: Tensor) -> Tensor:
     return out
 
 
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _is_whole(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+#: ``module.<key>``: (is the value valid, what is expected).
+_MODULE_KEYS: dict[str, tuple[Any, str]] = {
+    "lr": (lambda v: _is_number(v) and v > 0, "a number > 0"),
+    "weight_decay": (lambda v: _is_number(v) and v >= 0, "a number >= 0"),
+    "eps": (lambda v: _is_number(v) and v > 0, "a number > 0"),
+    "pct_start": (lambda v: _is_number(v) and 0 < v < 1, "a number between 0 and 1"),
+    "schedule_steps": (lambda v: v is None or (_is_whole(v) and v > 0), "a whole number > 0, or null"),
+    "loss_gamma": (lambda v: _is_number(v) and 0 < v <= 1, "a number in (0, 1]"),
+    "train_iters": (lambda v: _is_whole(v) and v >= 1, "a whole number >= 1"),
+    "eval_iters": (lambda v: _is_whole(v) and v >= 1, "a whole number >= 1"),
+    "nonfinite_loss": (lambda v: v in ("raise", "skip"), "raise or skip"),
+    "freeze_bn": (lambda v: isinstance(v, bool), "true or false"),
+}
+
+
+def check_module_config(module: Mapping[str, Any]) -> None:
+    """Refuse a ``module.*`` setting that :class:`RomniStereoModule` cannot take, naming the key.
+
+    Raises:
+        ConfigError: an unknown key or a value of the wrong kind (``module.lr=abc``).
+    """
+    for key, value in module.items():
+        if key not in _MODULE_KEYS:
+            raise ConfigError(f"module.{key}: no such setting; the module takes {', '.join(_MODULE_KEYS)}")
+        valid, expected = _MODULE_KEYS[key]
+        if not valid(value):
+            raise ConfigError(f"module.{key}={value!r}: expected {expected}")
+
+
 def _warn_any_rank(message: str) -> None:
     # The rank whose loss was non-finite warns, whichever it is (rank_zero_warn would stay silent on the others).
     import warnings
 
     warnings.warn(message, stacklevel=2)
+
+
+def rng_states() -> dict[str, Any]:
+    """The process's random generators (Python, NumPy, torch CPU and, where present, every CUDA device), in
+    types that ``torch.load(weights_only=True)`` reads."""
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()
+    states: dict[str, Any] = {"python": random.getstate(), "torch": torch.get_rng_state(),
+                              "numpy": {"kind": str(kind), "keys": torch.from_numpy(keys.astype(np.int64)),
+                                        "pos": int(pos), "has_gauss": int(has_gauss), "gauss": float(gauss)}}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        states["cuda"] = torch.cuda.get_rng_state_all()
+    return states
+
+
+def set_rng_states(states: Mapping[str, Any]) -> None:
+    """Restore what :func:`rng_states` returned."""
+    random.setstate(states["python"])
+    n = states["numpy"]
+    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+    torch.set_rng_state(states["torch"])
+    if "cuda" in states and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["cuda"])
 
 
 class _SkipUpdate(Exception):
@@ -175,6 +237,21 @@ class RomniStereoModule(L.LightningModule):
 
     def on_predict_start(self) -> None:
         self.accelerate()
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # Lightning keeps no random state in its checkpoints: a resumed run draws on as the killed one would have.
+        checkpoint["rng_states"] = rng_states()
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        self._restored_rng = checkpoint.get("rng_states")
+
+    def on_train_start(self) -> None:
+        # Restored here, after the loaders' workers took their seeds, as they had in the run that saved. The saved
+        # states are rank zero's, so only a single-process run takes them.
+        states = getattr(self, "_restored_rng", None)
+        if states is not None and self._world_size() == 1:
+            set_rng_states(states)
+        self._restored_rng = None
 
     def on_train_epoch_start(self) -> None:
         if self.hparams.freeze_bn:
