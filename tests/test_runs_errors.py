@@ -47,18 +47,38 @@ def test_resume_without_checkpoint_is_one_line_from_the_console_script(tmp_path:
         "checkpoint"]
 
 
+def _run_folders() -> list[Path]:
+    return [p for p in (Path(os.environ["ROMNI_RUNS_DIR"]) / "train").glob("*") if p.is_dir()]
+
+
 @pytest.mark.parametrize(("argv", "expected"), [
     (["init_from=/nonexistent.ckpt"], "/nonexistent.ckpt: no such run folder or checkpoint file"),
     (["trainer.max_steps=abc"], "trainer.max_steps='abc': expected a whole number"),
     (["model.backend=bogus"], "model.backend=bogus: expected one of auto, reference"),
     (["precision=fp16"], "precision=fp16: expected one of fp32, bf16, fp16-mixed"),
     (["checkpoint_every_n_steps=-3"], "checkpoint_every_n_steps=-3"),
-    (["objective=val/bogus"], "objective=val/bogus: this run logged no such metric; it logged "),
+    (["module.lr=abc"], "module.lr='abc': expected a number > 0"),
+    (["module.nonfinite_loss=foo"], "module.nonfinite_loss='foo': expected raise or skip"),
+    (["module.pct_start=1.5"], "module.pct_start=1.5: expected a number between 0 and 1"),
+    (["module.train_iters=0"], "module.train_iters=0: expected a whole number >= 1"),
 ])
-def test_bad_keys_are_named(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
-                            tiny_dataset: Callable[..., Path], argv: list[str], expected: str) -> None:
+def test_bad_keys_are_named_before_a_run_folder_is_made(monkeypatch: pytest.MonkeyPatch,
+                                                         capsys: pytest.CaptureFixture[str],
+                                                         tiny_dataset: Callable[..., Path], argv: list[str],
+                                                         expected: str) -> None:
     status, out = _main(monkeypatch, capsys, *_tiny(tiny_dataset().parent), *argv)
-    assert status == 2 and f"romni-train: error: {expected}" in out and "Traceback" not in out
+    assert status == 2 and "Traceback" not in out
+    assert out.strip().splitlines() == [f"romni-train: error: {out.split('error: ', 1)[1].strip()}"]
+    assert f"romni-train: error: {expected}" in out
+    assert _run_folders() == []  # refused before anything was built or written
+
+
+def test_an_objective_the_run_did_not_log_is_named(monkeypatch: pytest.MonkeyPatch,
+                                                   capsys: pytest.CaptureFixture[str],
+                                                   tiny_dataset: Callable[..., Path]) -> None:
+    status, out = _main(monkeypatch, capsys, *_tiny(tiny_dataset().parent), "objective=val/bogus")
+    assert status == 2 and "romni-train: error: objective=val/bogus: this run logged no such metric; it logged " in out
+    assert "Traceback" not in out
 
 
 def test_gpu_experiment_without_gpu_says_what_to_override(monkeypatch: pytest.MonkeyPatch,
@@ -76,6 +96,7 @@ def test_missing_data_root_and_dataset_without_config(monkeypatch: pytest.Monkey
     status, out = _main(monkeypatch, capsys, *_tiny(tmp_path / "nowhere"))
     assert status == 2 and "Traceback" not in out
     assert f"{tmp_path / 'nowhere' / 'tiny'}: dataset folder not found" in out
+    assert _run_folders() == []  # found before the model, the trainer or config.yaml
     (tmp_path / "data" / "tiny").mkdir(parents=True)  # a folder without config.yaml
     status, out = _main(monkeypatch, capsys, *_tiny(tmp_path / "data"))
     assert status == 2 and "Traceback" not in out

@@ -29,3 +29,20 @@ class SlowSteps(L.Callback):
         import time
 
         time.sleep(self.seconds)
+
+
+class KillOnce(L.Callback):
+    """SIGKILL this process at the start of training step ``step``, once: the ``marker`` file it writes first keeps
+    the resumed run (which composes the same callbacks) from being killed again."""
+
+    def __init__(self, step: int, marker: str) -> None:
+        self.step = step
+        self.marker = marker
+
+    def on_train_batch_start(self, trainer: L.Trainer, *_: object) -> None:
+        import signal
+        from pathlib import Path
+
+        if trainer.global_step == self.step and not Path(self.marker).exists():
+            Path(self.marker).write_text(str(os.getpid()))
+            os.kill(os.getpid(), signal.SIGKILL)

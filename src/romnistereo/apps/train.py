@@ -8,9 +8,11 @@ a folder) is reported in a line naming it, with exit status 2; ``HYDRA_FULL_ERRO
 
 from __future__ import annotations
 
+import contextlib
 import importlib.metadata
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -22,11 +24,12 @@ import lightning as L
 import torch
 import yaml
 from hydra.core.hydra_config import HydraConfig
-from hydra.errors import InstantiationException
+from hydra.errors import HydraException, InstantiationException
 from hydra.types import RunMode
 from hydra.utils import instantiate
 from lightning.pytorch.plugins.environments import SLURMEnvironment
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from romnistereo import __version__
 from romnistereo.accel import BACKENDS
@@ -40,14 +43,15 @@ from romnistereo.apps.common import (
     slurm_restart_count,
 )
 from romnistereo.apps.console import metrics_table
-from romnistereo.apps.inference import report_errors
+from romnistereo.apps.inference import USER_ERRORS, report_errors
 from romnistereo.geometry import ConfigError
 from romnistereo.training.callbacks import RequeueOnSignal
 from romnistereo.training.checkpoint_io import AtomicCheckpointIO
-from romnistereo.training.lineage import RUN_CONFIG, init_from, newest_checkpoint
-from romnistereo.training.module import RomniStereoModule
+from romnistereo.training.lineage import RUN_CONFIG, init_from, newest_checkpoint, run_dir_of
+from romnistereo.training.module import RomniStereoModule, check_module_config
 from romnistereo.training.precision import apply_precision, precision_plugin
 from romnistereo.training.recipe import recipe_record
+from romnistereo.training.resume import check_resume_config, record_resume, resume_arguments
 
 METRICS_FILE = "metrics.json"
 TIMING_FILE = "timing.json"
@@ -103,6 +107,7 @@ def validate_config(cfg: DictConfig) -> None:
             chosen = f"trainer={trainer}" if by_user else f"experiment={experiment} chose trainer={trainer}"
         raise TrainConfigError(f"{chosen}, but this machine has no CUDA GPU (torch.cuda.is_available() is False); "
                                "override trainer=cpu to run it on the CPU")
+    check_module_config(cfg.module)
     apply_precision(cfg)
 
 
@@ -262,13 +267,33 @@ def _objective(cfg: DictConfig, scalars: dict[str, float]) -> float | None:
     return scalars[str(name)]
 
 
+def _hydra_files_only(run_dir: Path) -> bool:
+    """Whether ``run_dir`` holds nothing but what Hydra writes into a new job's folder (``.hydra/``, the log)."""
+    return run_dir.is_dir() and all(p.name == ".hydra" or p.suffix == ".log" for p in run_dir.iterdir())
+
+
+def _remove_hydra_files(run_dir: Path) -> None:
+    shutil.rmtree(run_dir / ".hydra", ignore_errors=True)
+    for log_file in run_dir.glob("*.log"):
+        log_file.unlink(missing_ok=True)
+    with contextlib.suppress(OSError):
+        run_dir.rmdir()
+
+
 def _run_and_close(cfg: DictConfig) -> tuple[Path, float | None]:
     failed = True
+    run_dir = Path(cfg.paths.run_dir)
+    # A run refused for its input leaves no run folder behind (Hydra made one for the job before it started).
+    new_folder = not cfg.get("resume") and _hydra_files_only(run_dir)
     try:
         run_dir, scalars = _run(cfg)
         value = _objective(cfg, scalars)
         failed = False
         return run_dir, value
+    except (*USER_ERRORS, OmegaConfBaseException, HydraException):
+        if new_folder and _hydra_files_only(run_dir) and not _is_child_process():
+            _remove_hydra_files(run_dir)
+        raise
     finally:
         # A wandb run left open is re-used by the next job of a Hydra multirun (Lightning's WandbLogger takes
         # over wandb.run): close it so that every job logs into its own run.
@@ -284,12 +309,15 @@ def _run(cfg: DictConfig) -> tuple[Path, dict[str, float]]:
     run_dir = Path(cfg.paths.run_dir)
     resume_ckpt = _resume_checkpoint(cfg, run_dir)
     _guard_run_dir(run_dir, resume_ckpt is not None, bool(cfg.get("overwrite")))
+    resumed_changes: dict[str, tuple[Any, Any]] | None = None
+    if resume_ckpt is not None and not _is_child_process():
+        resumed_changes = check_resume_config(run_dir, OmegaConf.to_container(cfg, resolve=True))
     if cfg.get("init_from") and resume_ckpt is None:
         # Before the data is loaded: a wrong path fails in a second, not after minutes of rendering.
         resolve_checkpoint(resolve_init_source(cfg.init_from, cfg.paths.runs_dir))
-    L.seed_everything(cfg.seed, workers=True)
-
     datamodule = instantiate(cfg.data)
+    datamodule.check_sources()
+    L.seed_everything(cfg.seed, workers=True)
     data_spec = {"equirect_size": list(datamodule.equirect_size), "num_invdepth": datamodule.num_invdepth,
                  "phi_deg": datamodule.phi_deg, "use_rgb": datamodule.use_rgb}
     module = RomniStereoModule(net=cfg.model, data_spec=data_spec, **cfg.module)
@@ -301,6 +329,11 @@ def _run(cfg: DictConfig) -> tuple[Path, dict[str, float]]:
     trainer = build_trainer(cfg)
     if trainer.is_global_zero:
         save_run_config(cfg, run_dir, lineage, recipe_record(cfg, datamodule, _hydra_choice("experiment")))
+        if resume_ckpt is not None and resumed_changes is not None:
+            how = "resume" if cfg.get("resume") else "requeue"
+            extra = {"slurm_restart": slurm_restart_count()} if how == "requeue" else {}
+            step = int(torch.load(resume_ckpt, map_location="cpu", weights_only=False).get("global_step", -1))
+            record_resume(run_dir, resume_ckpt, step, resumed_changes, how, {**extra, "code": code_version()})
         if lineage is not None:
             for logger in trainer.loggers:
                 logger.log_hyperparams({"lineage/parent_checkpoint": lineage["parent_checkpoint"],
@@ -341,11 +374,23 @@ def _check_resume_argument(argv: list[str]) -> None:
                 newest_checkpoint(value)
 
 
+def _single_resume(argv: list[str]) -> str | None:
+    """The run that ``resume=`` names on a single run's command line (None for none or a multirun)."""
+    if "-m" in argv or "--multirun" in argv:
+        return None
+    values = [a.split("=", 1)[1] for a in argv if a.startswith("resume=")]
+    return values[-1] if values and values[-1] not in ("", "null", "None") else None
+
+
 def main() -> None:
     """Console entry point (``romni-train``)."""
     register_resolvers()
     task = report_errors("romni-train")(optimize)
     report_errors("romni-train")(_check_resume_argument)(sys.argv[1:])
+    resume = _single_resume(sys.argv[1:])
+    if resume is not None:
+        # The run's own command line, then the user's (see romnistereo.training.resume).
+        sys.argv[1:] = report_errors("romni-train")(resume_arguments)(sys.argv[1:], run_dir_of(resume))
     hydra.main(version_base="1.3", config_path=config_path(), config_name="train")(task)()
 
 

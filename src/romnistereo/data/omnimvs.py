@@ -175,7 +175,8 @@ class OmniMVSOptions:
         )
 
 
-def _check_root(root: Path) -> Path:
+def check_dataset_root(root: Path) -> Path:
+    """``root`` when it is a dataset folder with a ``config.yaml``; a :class:`DataFileError` naming what is missing."""
     if not root.exists():
         raise DataFileError(
             f"{root}: dataset folder not found; pass the folder that holds config.yaml and cam1..cam4 "
@@ -257,7 +258,7 @@ class OmniMVSDataset(torch.utils.data.Dataset):
         name: str | None = None,
     ) -> None:
         super().__init__()
-        self._root = _check_root(Path(root))
+        self._root = check_dataset_root(Path(root))
         self._options = options if options is not None else OmniMVSOptions()
         config_path = self._root / "config.yaml"
         self._rig = load_rig(config_path)
