@@ -4,6 +4,7 @@ acceleration (outputs and all gradients, at sizes where it engages), the seam's 
 from __future__ import annotations
 
 import copy
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -13,7 +14,7 @@ from torch import Tensor, nn
 
 from test_accel_volumes import grids_with_edge_cases
 
-from romnistereo.accel import BACKENDS, accelerate, applied_accelerations, registered
+from romnistereo.accel import BACKENDS, accelerate, applied_accelerations, refused_accelerations, registered
 from romnistereo.model import (
     AdaptiveContext,
     AllWeighting,
@@ -26,6 +27,7 @@ from romnistereo.model import (
     RomniStereo,
     UnaryExtractor,
 )
+from romnistereo.model.generators import PointwiseMLP
 
 
 @dataclass
@@ -163,6 +165,7 @@ def test_acceleration_equals_the_reference(name: str) -> None:
     fast = copy.deepcopy(reference)
     applied = accelerate(fast, "auto", "cpu")
     assert case.acceleration in applied, f"{case.acceleration} did not engage ({applied})"
+    assert refused_accelerations(fast, "auto", "cpu") == []
     ref_out, ref_grads = _outputs_and_grads(reference, case)
     fast_out, fast_grads = _outputs_and_grads(fast, case)
     # Winograd and the fused sums change the rounding only: the tolerance is relative to the output scale.
@@ -210,6 +213,159 @@ def test_accelerated_model_equals_the_reference(generator: str, recompute: str) 
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-4)
 
 
+class DoubledConv(PanoConv2d):
+    """A researcher's gate conv: twice the plain conv's output."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return 2 * super().forward(x)
+
+
+class ScaledMLP(PointwiseMLP):
+    """A researcher's weighting MLP: three times the plain MLP's logits."""
+
+    def forward(self, parts: list[Tensor]) -> Tensor:
+        return 3 * super().forward(parts)
+
+
+class ShiftedBatchNorm(nn.BatchNorm2d):
+    """A researcher's normalisation: the plain BatchNorm's output shifted by 0.5."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return super().forward(x) + 0.5
+
+
+class ScaleHook:
+    """A forward hook that scales every tensor its module returns by 1.5 and records the batch sizes it saw; as a
+    pre-hook (``pre=True``) it doubles the first input instead."""
+
+    def __init__(self, pre: bool = False) -> None:
+        self.pre = pre
+        self.batches: list[int] = []
+
+    def __call__(self, module: nn.Module, inputs: tuple, output: object = None) -> object:
+        if self.pre:
+            self.batches.append(inputs[0].shape[0])
+            return (2 * inputs[0], *inputs[1:])
+        outs = output if isinstance(output, tuple) else (output,)
+        self.batches.append(outs[0].shape[0])
+        scaled = tuple(1.5 * o for o in outs)
+        return scaled if isinstance(output, tuple) else scaled[0]
+
+    def register(self, module: nn.Module) -> ScaleHook:
+        if self.pre:
+            module.register_forward_pre_hook(self)
+        else:
+            module.register_forward_hook(self)
+        return self
+
+
+def _subclass(path: str, cls: type[nn.Module]) -> Callable[[nn.Module], None]:
+    def modify(module: nn.Module) -> None:
+        module.get_submodule(path).__class__ = cls  # the same parameters, the subclass's forward
+
+    return modify
+
+
+def _hook(path: str, pre: bool = False) -> Callable[[nn.Module], ScaleHook]:
+    return lambda module: ScaleHook(pre).register(module.get_submodule(path))
+
+
+@dataclass
+class Bypass:
+    """A parity case (:data:`CASES`) whose component has a subclassed submodule or a hook the acceleration would
+    bypass: the acceleration must leave the component at ``path`` on the reference path."""
+
+    case: str
+    modify: Callable[[nn.Module], ScaleHook | None]
+    path: str
+    reason: str
+    still_applied: tuple[str, ...] = ()  # other accelerations that still engage
+
+
+BYPASSES: dict[str, Bypass] = {
+    "gru_subclassed_gate": Bypass("gru", _subclass("convz", DoubledConv), "",
+                                  f"convz is a {__name__}.DoubledConv (a subclass of PanoConv2d)",
+                                  ("update.fast_conv",)),
+    "gru_hooked_gate": Bypass("gru", _hook("convr"), "", "convr has a forward hook", ("update.fast_conv",)),
+    "gru_wide_pre_hooked_gate": Bypass("gru_wide", _hook("convz", pre=True), "", "convz has a forward pre-hook",
+                                       ("update.fast_conv",)),
+    "opposite_adaptive_subclassed_mapping": Bypass(
+        "cost_volume_opposite_adaptive", _subclass("volume_gen.reference_mapping", ScaledMLP), "cost_volume",
+        f"volume_gen.reference_mapping is a {__name__}.ScaledMLP (a subclass of PointwiseMLP)"),
+    "opposite_adaptive_eval_subclassed_mapping": Bypass(
+        "cost_volume_opposite_adaptive_eval", _subclass("volume_gen.reference_mapping", ScaledMLP), "cost_volume",
+        f"volume_gen.reference_mapping is a {__name__}.ScaledMLP"),
+    "all_weighting_hooked_mapping": Bypass("cost_volume_all_weighting", _hook("volume_gen.target_mapping"),
+                                           "cost_volume", "volume_gen.target_mapping has a forward hook"),
+    "interleaving_hooked_generator": Bypass("cost_volume_interleaving", _hook("volume_gen"), "cost_volume",
+                                            "volume_gen has a forward hook"),
+    "conv_bn_relu_subclassed_bn": Bypass("conv_bn_relu_c4_eval", _subclass("bn", ShiftedBatchNorm), "",
+                                         f"bn is a {__name__}.ShiftedBatchNorm (a subclass of BatchNorm2d)"),
+    # Its own hooks run around the fast forward (conv_bn_relu stays); the extractor's layout pass would call the
+    # hooked layer one image at a time.
+    "extractor_hooked_layer": Bypass("extractor_eval", _hook("layers.3"), "", "layers.3 has a forward hook",
+                                     ("extractor.conv_bn_relu",)),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BYPASSES))
+def test_a_subclassed_or_hooked_submodule_keeps_the_reference_path(name: str,
+                                                                   caplog: pytest.LogCaptureFixture) -> None:
+    bypass = BYPASSES[name]
+    case = CASES[bypass.case]
+    reference = case.build()
+    fast = copy.deepcopy(reference)
+    ref_hook, fast_hook = bypass.modify(reference), bypass.modify(fast)
+    with caplog.at_level(logging.INFO, logger="romnistereo.accel.registry"):
+        applied = accelerate(fast, "auto", "cpu")
+    target = next(a.target for a in registered() if a.name == case.acceleration)
+    assert case.acceleration not in applied and set(bypass.still_applied) <= set(applied), applied
+    assert type(fast.get_submodule(bypass.path)) is target
+    where = f"{case.acceleration} at {bypass.path or type(fast).__name__}: "
+    refused = refused_accelerations(fast, "auto", "cpu")
+    assert len(refused) == 1 and refused[0].startswith(where) and bypass.reason in refused[0], refused
+    assert where in caplog.text and bypass.reason in caplog.text
+    ref_out, ref_grads = _outputs_and_grads(reference, case)
+    fast_out, fast_grads = _outputs_and_grads(fast, case)
+    for k, (a, b) in enumerate(zip(fast_out, ref_out)):
+        scale = b.abs().max().item() + 1e-6
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * scale, msg=f"{name}: output {k}")
+    scale = max(g.abs().max().item() for g in ref_grads) + 1e-6
+    for k, (a, b) in enumerate(zip(fast_grads, ref_grads)):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * scale, msg=f"{name}: gradient {k}")
+    with torch.no_grad():  # the inference paths (the extractor's one image at a time, the fused volume's chunks)
+        for k, (a, b) in enumerate(zip(case.run(fast, case.inputs()), case.run(reference, case.inputs()))):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * (b.abs().max().item() + 1e-6),
+                                       msg=f"{name}: inference output {k}")
+    if ref_hook is not None:
+        assert fast_hook.batches == ref_hook.batches and ref_hook.batches  # the hook ran, as often, on the same batch
+
+
+def test_a_global_module_hook_keeps_the_fused_gates_off() -> None:
+    torch.manual_seed(0)
+    gru = ConvGRU(8, 4 + 128)
+    calls: list[str] = []
+    handle = torch.nn.modules.module.register_module_forward_hook(
+        lambda module, inputs, output: calls.append(type(module).__name__) if isinstance(module, PanoConv2d) else None)
+    try:
+        applied = accelerate(gru, "auto", "cpu")
+        assert applied == ["update.fast_conv"]
+        refused = refused_accelerations(gru, "auto", "cpu")
+        assert refused == ["update.fused_gru_gates at ConvGRU: a global module forward hook is registered, which the "
+                           "fast path would not run on convz"]
+        gru(torch.randn(1, 8, 4, 6), torch.randn(1, 132, 4, 6))
+        assert calls == ["FastPanoConv2d"] * 3  # convz, convr, convq, each through its own call
+    finally:
+        handle.remove()
+    assert accelerate(gru, "auto", "cpu") == ["update.fast_conv", "update.fused_gru_gates"]
+
+
+def test_the_main_jobs_network_gets_every_acceleration() -> None:
+    model = RomniStereo(base_channel=4, num_invdepth=32)
+    assert accelerate(model, "auto", "cpu") == sorted(a.name for a in registered())
+    assert refused_accelerations(model, "auto", "cpu") == [] and refused_accelerations(model, "reference") == []
+
+
 class SharpWeighting(OppositeAdaptive):
     """A researcher's variant: the opposite weights sharpened (squared logits' sign kept)."""
 
@@ -226,6 +382,9 @@ def test_a_subclass_keeps_its_own_formula_under_auto() -> None:
     reference = copy.deepcopy(model)
     applied = accelerate(model, "auto")
     assert "cost_volume.fused" not in applied and "cost_volume.fused" in accelerate(parent, "auto")
+    assert refused_accelerations(model) == [
+        f"cost_volume.fused at cost_volume: volume_gen is a {__name__}.SharpWeighting, which has no fused form "
+        "(those of: AllWeighting, Interleaving, OppositeAdaptive)"]
     assert type(model.volume_gen) is SharpWeighting
     imgs, grids = torch.randn(1, 4, 1, 96, 100), _grids()
 

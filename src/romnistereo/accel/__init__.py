@@ -4,7 +4,9 @@
     applied = accelerate(model, backend="auto", device=torch.device("cpu"))   # -> list of acceleration names
 
 ``backend='reference'`` applies none (and undoes earlier ones); ``'auto'`` every registered acceleration that
-supports the device and dtype. The network's code in :mod:`romnistereo.model` never imports this package.
+supports the device and dtype, on every module it was written for (exact types, no hooks it would bypass; the
+others are logged and listed by ``refused_accelerations``). The network's code in :mod:`romnistereo.model` never
+imports this package.
 """
 
 from romnistereo.accel.registry import (
@@ -13,7 +15,9 @@ from romnistereo.accel.registry import (
     accelerate,
     applied_accelerations,
     native_bf16_cpu,
+    refused_accelerations,
     registered,
 )
 
-__all__ = ["BACKENDS", "Acceleration", "accelerate", "applied_accelerations", "native_bf16_cpu", "registered"]
+__all__ = ["BACKENDS", "Acceleration", "accelerate", "applied_accelerations", "native_bf16_cpu",
+           "refused_accelerations", "registered"]

@@ -6,7 +6,9 @@ Each built-in volume generator has a *fused form* here (:data:`FUSED_FORMS`, key
 generator's first MLP layer is applied per fisheye pixel (``fisheye_tables``) and gathered with the features, then
 ``combine`` finishes the MLP and the blend at the gathered points; opposite adaptive weighting also has a fused
 training pass (:class:`_OppositeVolumes`). A generator without a fused form (any subclass too: it may compute
-something else) takes the reference path of :class:`~romnistereo.model.cost_volume.CostVolume`.
+something else) takes the reference path of :class:`~romnistereo.model.cost_volume.CostVolume`, and so does a
+generator whose submodules are not exactly those its form reads (``FusedForm.children``), or that carries hooks
+(:func:`generator_refusal`).
 
 :class:`FusedCostVolume` is a drop-in for :class:`~romnistereo.model.cost_volume.CostVolume`: same outputs up to
 rounding, same gradients; its reference volume is channels-last in memory (a [B, h, w, n, C] tensor seen as
@@ -20,8 +22,9 @@ from collections import OrderedDict
 from collections.abc import Callable
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
+from romnistereo.accel import exact
 from romnistereo.accel.corr import FastCorrPyramid
 from romnistereo.accel.native import ops
 from romnistereo.accel.sweep_table import SweepTable, sweep_gather
@@ -202,7 +205,12 @@ class FusedForm:
 
     ``training_volumes(gen, tables, sweep)``: optional fused training pass: the four cameras' tables (which require
     grad) -> (reference [points, C], correlation [points]), or None where it does not apply.
+
+    ``children``: the exact types of the generator's submodules whose weights the form reads (every submodule
+    must be one of them, see :func:`romnistereo.accel.exact.refusal`).
     """
+
+    children: tuple[type[nn.Module], ...] = ()
 
     @staticmethod
     def fisheye_tables(gen: VolumeGenerator, cam: int, features: Tensor, coords: Tensor) -> list[Tensor]:
@@ -258,6 +266,8 @@ def _shifted_bias(mlp: PointwiseMLP, grid_embedding: bool, grid_start: int) -> T
 class OppositeAdaptiveForm(FusedForm):
     """:class:`OppositeAdaptive`: per camera [S | P], then each opposite pair's blend."""
 
+    children = (PointwiseMLP, nn.Conv3d)
+
     @staticmethod
     def _mlp_and_slot(gen: OppositeAdaptive, cam: int) -> tuple[PointwiseMLP, int]:
         if cam in (FRONT, BACK):
@@ -312,6 +322,8 @@ class OppositeAdaptiveForm(FusedForm):
 class AllWeightingForm(FusedForm):
     """:class:`AllWeighting`: per camera [S | P_ref | P_tgt], then the softmax over the four cameras."""
 
+    children = (PointwiseMLP, nn.Conv3d)
+
     @staticmethod
     def fisheye_tables(gen: VolumeGenerator, cam: int, features: Tensor, coords: Tensor) -> list[Tensor]:
         c = gen.channels
@@ -349,6 +361,17 @@ FUSED_FORMS: dict[type[VolumeGenerator], type[FusedForm]] = {
     OppositeAdaptive: OppositeAdaptiveForm,
     AllWeighting: AllWeightingForm,
 }
+
+
+def generator_refusal(generator: nn.Module, name: str = "the generator") -> str | None:
+    """Why the fused cost volume must not compute ``generator`` (it takes the reference path), or None: its class has
+    no fused form, a submodule is not exactly of a type its form reads, or it or a submodule carries hooks."""
+    form = FUSED_FORMS.get(type(generator))
+    if form is None:
+        fused = ", ".join(sorted(g.__name__ for g in FUSED_FORMS))
+        return f"{name} is a {exact.class_name(type(generator))}, which has no fused form (those of: {fused})"
+    return exact.refusal(generator, form.children, itself=True, name=name)
+
 
 #: Values (points x channels) per chunk of the fused inference pass: large enough that per-op overheads vanish,
 #: small enough that the chunk temporaries stay a few MB (BENCHMARKS.md, "Tuning constants of the accelerations").
@@ -415,9 +438,10 @@ class FusedCostVolume(CostVolume):
         return table
 
     def forward(self, features: Tensor, grids: Tensor, generator: VolumeGenerator) -> tuple[Tensor, Tensor]:
-        form = FUSED_FORMS.get(type(generator))
-        if form is None or min(features.shape[-2:]) < 2:
+        # Checked at every call: the generator is passed in, not a submodule the registry checked.
+        if generator_refusal(generator) is not None or min(features.shape[-2:]) < 2:
             return super().forward(features, grids, generator)
+        form = FUSED_FORMS[type(generator)]
         if grids.dim() != 5 or grids.shape[0] != NUM_CAMERAS or grids.shape[-1] != 2:
             raise ValueError(f"grids must be [4, h, w, n, 2], got {tuple(grids.shape)}")
         device = features.device.type

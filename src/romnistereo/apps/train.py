@@ -312,6 +312,7 @@ def _run(cfg: DictConfig) -> tuple[Path, dict[str, float]]:
         # The accelerations training ran with (the test's timing below adds its own numbers to the same record).
         (run_dir / TIMING_FILE).write_text(json.dumps({"backend": module.backend,
                                                        "accelerations": module.accelerations,
+                                                       "accelerations_skipped": module.accelerations_skipped,
                                                        "threads": torch.get_num_threads()}, indent=2))
 
     if cfg.get("test", True) and datamodule.test_names:

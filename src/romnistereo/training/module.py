@@ -15,7 +15,7 @@ from lightning.pytorch.utilities import rank_zero_warn
 from omegaconf import DictConfig, OmegaConf
 from torch import Tensor, nn
 
-from romnistereo.accel import accelerate
+from romnistereo.accel import accelerate, refused_accelerations
 from romnistereo.metrics import OmniMVSMetrics
 from romnistereo.model.loss import sequence_loss
 from romnistereo.training.network import build_network
@@ -119,6 +119,8 @@ class RomniStereoModule(L.LightningModule):
         self.net, self.backend = build_network(net_cfg)
         #: The accelerations applied to the network for the device it runs on (see ``backend``).
         self.accelerations: list[str] = []
+        #: Those left off a component they were not written for, 'NAME at PATH: REASON' (a subclass, a hook).
+        self.accelerations_skipped: list[str] = []
         self.num_invdepth = int(self.net.num_invdepth)
         self._grids: dict[str, Tensor] = {}
         self.val_metrics = nn.ModuleDict()
@@ -162,6 +164,7 @@ class RomniStereoModule(L.LightningModule):
     def accelerate(self) -> list[str]:
         """Apply the backend's accelerations for the module's current device; returns their names."""
         self.accelerations = accelerate(self.net, self.backend, self.device)
+        self.accelerations_skipped = refused_accelerations(self.net, self.backend, self.device)
         return self.accelerations
 
     def on_fit_start(self) -> None:
@@ -321,6 +324,7 @@ class RomniStereoModule(L.LightningModule):
             "iters": int(self.hparams.eval_iters),
             "backend": self.backend,
             "accelerations": list(self.accelerations),
+            "accelerations_skipped": list(self.accelerations_skipped),
             "threads": torch.get_num_threads(),
         }
 
