@@ -226,9 +226,13 @@ def test_config_and_code_differences_are_reported(tmp_path: Path) -> None:
 
 
 def test_variant_inferred_from_the_model_settings() -> None:
+    # The model parts as romni-train saves them; a built-in name only for an exact match.
     for variant, (generator, context) in MODEL.items():
-        cfg = {"model": {"volume_generator": generator, "context": {"_target_": f"romnistereo.model.{context}"}}}
+        cfg = {"model": {"volume_generator": generator, "context": {"_target_": f"romnistereo.model.{context}",
+                                                                    "_partial_": True}}}
         assert infer_variant(cfg) == variant
+    cfg["model"]["context"]["hidden"] = 3
+    assert infer_variant(cfg) == "custom"
 
 
 def test_metrics_fall_back_to_wandb_summary(tmp_path: Path) -> None:

@@ -48,6 +48,7 @@ from romnistereo.training.lineage import RUN_CONFIG, init_from, newest_checkpoin
 from romnistereo.training.module import RomniStereoModule
 from romnistereo.training.precision import apply_precision, precision_plugin
 from romnistereo.training.recipe import recipe_record
+from romnistereo.training.variants import recorded_variant
 
 METRICS_FILE = "metrics.json"
 TIMING_FILE = "timing.json"
@@ -176,6 +177,7 @@ def save_run_config(cfg: DictConfig, run_dir: Path, lineage: dict[str, Any] | No
     doc = OmegaConf.to_container(cfg, resolve=True)
     assert isinstance(doc, dict)
     doc["code"] = code_version()  # lets romni-report flag runs of one table made by different code
+    doc.update(recorded_variant(doc.get("model") or {}, doc.get("variant")))  # from the model, not the key
     if recipe is not None:
         doc["recipe"] = recipe
     if lineage is not None:

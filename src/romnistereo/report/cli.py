@@ -14,14 +14,16 @@ import math
 import sys
 import webbrowser
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from romnistereo.report.collect import RunRecord, collect
+from romnistereo.report.collect import RunRecord, Unreadable, scan
+from romnistereo.report.groups import RecipeGroup, group_runs, mixed_recipe_warning
 from romnistereo.report.html import render_html
 from romnistereo.report.stats import (
     AblationStats,
+    FinetuneEffect,
     ablation_stats,
     finetune_document,
     finetune_effects,
@@ -49,14 +51,28 @@ class ReportError(RuntimeError):
 
 
 @dataclass
+class GroupReport:
+    """One recipe group's tables and statistics (:mod:`romnistereo.report.groups`)."""
+
+    group: RecipeGroup
+    tables: list[Table]
+    stats: AblationStats
+    finetune: dict[int, dict[str, dict[str, FinetuneEffect]]]
+
+
+@dataclass
 class Report:
-    """What :func:`build_report` read and wrote."""
+    """What :func:`build_report` read and wrote; ``tables`` and ``stats`` are the first (largest) group's."""
 
     out: Path
     runs: list[RunRecord]
     tables: list[Table]
     files: list[Path]
     stats: AblationStats
+    groups: list[GroupReport] = field(default_factory=list)
+    unreadable: list[Unreadable] = field(default_factory=list)
+    #: The report's own warnings (several recipes, unreadable folders); each table adds its own.
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def html(self) -> Path:
@@ -108,27 +124,57 @@ def build_report(paths: Sequence[str | Path], out: str | Path, overwrite: bool =
         raise ReportError(f"--out {out} is not empty; pass --overwrite to replace the report files in it "
                           f"({', '.join(OUTPUTS)}), or name a new folder")
     try:
-        runs = collect(paths)
+        runs, unreadable = scan(paths)
     except FileNotFoundError as err:
         raise ReportError(str(err)) from err
     if not runs:
-        raise ReportError(f"no run folders (a config.yaml saved by romni-train) under {', '.join(map(str, paths))}")
+        found = "".join(f"; unreadable: {u.path}: {u.reason}" for u in unreadable)
+        raise ReportError(f"no run folders (a config.yaml saved by romni-train) under "
+                          f"{', '.join(map(str, paths))}{found}")
     paper = paper_index(load_paper_results())
-    tables = build_tables(runs, paper)
-    by_name = {t.name: t for t in tables}
-    stats = ablation_stats(by_name["ablation"], paper)
-    finetune = finetune_effects(by_name["main"])
-    document = {**stats_document(stats, by_name["ablation"]), "finetune": finetune_document(finetune),
-                "runs": [_run_summary(r) for r in runs]}
+    groups = []
+    for group in group_runs(runs):
+        tables = build_tables(group.runs, paper)
+        by_name = {t.name: t for t in tables}
+        groups.append(GroupReport(group, tables, ablation_stats(by_name["ablation"], paper),
+                                  finetune_effects(by_name["main"])))
+    warnings = [w for w in [mixed_recipe_warning([g.group for g in groups])] if w]
+    warnings += [f"unreadable run folder {u.path}: {u.reason}; it is in no table" for u in unreadable]
+    first = groups[0]
+    by_name = {t.name: t for t in first.tables}
+
+    def numbers(g: GroupReport) -> dict[str, Any]:
+        ablation = {t.name: t for t in g.tables}["ablation"]
+        return {**stats_document(g.stats, ablation), "finetune": finetune_document(g.finetune)}
+
+    group_of = {id(r): g.group.index for g in groups for r in g.group.runs}
+    summaries = [{**_run_summary(r), "recipe_group": group_of[id(r)]} for r in runs]
+    document = {**numbers(first), "runs": summaries,
+                "groups": [{**g.group.document(), **numbers(g)} for g in groups],
+                "unreadable": [{"path": str(u.path), "reason": u.reason} for u in unreadable]}
+    document["warnings"] = [*warnings, *first.stats.warnings]
+    sections = [(_group_title(g, len(groups)), g.tables) for g in groups]
+
+    def per_group(render: Any, name: str, comment: str) -> str:
+        if len(groups) == 1:
+            return str(render({t.name: t for t in first.tables}[name]))
+        return "\n".join(f"{comment} {title}\n\n" + str(render({t.name: t for t in tables}[name]))
+                         for title, tables in sections)
+
     texts = {
-        "report.md": report_markdown(runs, tables, title),
-        "ablation.md": table_markdown(by_name["ablation"]),
-        "main_table.md": table_markdown(by_name["main"]),
-        "ablation.tex": table_latex(by_name["ablation"]),
-        "main_table.tex": table_latex(by_name["main"]),
-        "index.html": render_html(runs, tables, paper, title, [str(p) for p in paths], stats, finetune),
+        "report.md": report_markdown(runs, first.tables, title, sections=sections if len(groups) > 1 else None,
+                                     warnings=warnings, unreadable=[(str(u.path), u.reason) for u in unreadable]),
+        "ablation.md": per_group(table_markdown, "ablation", "##"),
+        "main_table.md": per_group(table_markdown, "main", "##"),
+        "ablation.tex": per_group(table_latex, "ablation", "%"),
+        "main_table.tex": per_group(table_latex, "main", "%"),
+        "index.html": render_html(runs, first.tables, paper, title, [str(p) for p in paths], first.stats,
+                                  first.finetune, groups=[(_group_title(g, len(groups)), g.group.runs, g.tables,
+                                                           g.stats, g.finetune) for g in groups],
+                                  warnings=warnings, unreadable=[(str(u.path), u.reason) for u in unreadable],
+                                  run_groups={str(r.path): group_of[id(r)] for r in runs}),
         "report.json": json.dumps(_json_safe(document), indent=2, default=str, allow_nan=False) + "\n",
-        "runs.json": json.dumps([_run_summary(r) for r in runs], indent=2, default=str) + "\n",
+        "runs.json": json.dumps(summaries, indent=2, default=str) + "\n",
     }
     out.mkdir(parents=True, exist_ok=True)
     files = []
@@ -136,7 +182,12 @@ def build_report(paths: Sequence[str | Path], out: str | Path, overwrite: bool =
         path = out / name
         path.write_text(text, encoding="utf-8")
         files.append(path)
-    return Report(out, runs, tables, files, stats)
+    return Report(out, runs, first.tables, files, first.stats, groups, unreadable, warnings)
+
+
+def _group_title(group: GroupReport, count: int) -> str:
+    g = group.group
+    return f"Recipe group {g.index} of {count} ({len(g.runs)} runs): {g.label}"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -163,9 +214,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     for run in report.runs:
         if not run.finished:
             print(f"  {run.status}: {run.path}: {run.reason}")
-    for table in report.tables:
-        for warning in table.warnings:
-            print(f"  warning: {warning}")
+    for item in report.unreadable:
+        print(f"  unreadable: {item.path}: {item.reason}")
+    if len(report.groups) > 1:
+        for group in report.groups:
+            print(f"  recipe group {group.group.index} ({len(group.group.runs)} runs): {group.group.label}")
+    for warning in report.warnings:
+        print(f"  warning: {warning}")
+    for group in report.groups:
+        for table in group.tables:
+            for warning in table.warnings:
+                print(f"  warning: {warning}" + (f" [recipe group {group.group.index}]"
+                                                 if len(report.groups) > 1 else ""))
     print(f"report: {report.html} (and report.json, report.md, *.tex)")
     if args.open and not _open_in_browser(report.html):
         print("  --open: no web browser found here; open the file above by hand", file=sys.stderr)

@@ -16,12 +16,14 @@ import os
 import re
 import struct
 import time
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
+
+from romnistereo.training.variants import CUSTOM, builtin_variant_models, identify_variant
 
 METRICS = (">1", ">3", ">5", "MAE", "RMS")
 RUN_CONFIG = "config.yaml"
@@ -71,6 +73,8 @@ class RunRecord:
     #: Dataset -> the newest validation figure ``vis/epochNNN_<dataset>.png``.
     images: dict[str, Path] = field(default_factory=dict)
     wandb: WandbInfo | None = None
+    #: The report row of the run's model (:func:`run_variant`); empty: worked out from the config when asked.
+    variant_row: str = ""
 
     @property
     def finished(self) -> bool:
@@ -103,8 +107,8 @@ class RunRecord:
 
     @property
     def variant(self) -> str:
-        """The ``variant`` key of the config, else the variant the model settings amount to."""
-        return str(self.config.get("variant") or infer_variant(self.config))
+        """The built-in variant the run's model is, else its ``custom (...)`` label (:func:`run_variant`)."""
+        return self.variant_row or run_variant(self.config)
 
     @property
     def recipe(self) -> dict[str, Any]:
@@ -141,61 +145,123 @@ class RunRecord:
         return f"{self.task_name} [{self.variant}, C={self.base_channel}, {self.stage}, seed {self.seed}]"
 
 
-def infer_variant(config: Mapping[str, Any]) -> str:
-    """The ablation row (conf/variant) that a saved config's model settings correspond to, or ``custom``."""
-    model = config.get("model") or {}
-    generator = model.get("volume_generator") or {}
-    target = str(generator.get("_target_", ""))
-    zero_context = str((model.get("context") or {}).get("_target_", "")).endswith("ZeroContext")
-    grid = bool(generator.get("grid_embedding", False))
-    if target.endswith("Interleaving") and not zero_context:
-        return "interleaving"
-    if target.endswith("AllWeighting") and not zero_context:
-        return "all_weighting"
-    if target.endswith("OppositeAdaptive"):
-        if grid and not zero_context:
-            return "full"
-        if not grid and not zero_context:
-            return "no_grid_embedding"
-        if grid and zero_context:
-            return "zero_context"
-    return "custom"
+def infer_variant(config: Mapping[str, Any], references: Mapping[str, Mapping[str, Any]] | None = None) -> str:
+    """The conf/variant option whose model parts a saved config's model equals exactly, or ``custom``."""
+    refs = builtin_variant_models() if references is None else references
+    return str(identify_variant(config.get("model") or {}, refs)["variant"])
+
+
+def custom_label(detail: Mapping[str, Any]) -> str:
+    """The row of a custom model: ``custom (volume_generator=..., context=...)``; one row per distinct detail."""
+    return f"{CUSTOM} (" + ", ".join(f"{k}={v}" for k, v in detail.items()) + ")"
+
+
+def run_variant(config: Mapping[str, Any], references: Mapping[str, Mapping[str, Any]] | None = None) -> str:
+    """The report row of a run's model: a built-in variant's name only when the saved model equals it exactly.
+
+    A run that records ``variant: custom`` (with ``variant_detail``) or whose model matches no built-in variant gets
+    its :func:`custom_label`, whatever its ``variant`` key says (runs saved before the record was read off the model
+    say ``full`` for any model). A ``variant`` key that names no built-in option (a user's own option) is kept.
+    """
+    refs = builtin_variant_models() if references is None else references
+    recorded = config.get("variant")
+    detail = config.get("variant_detail")
+    if recorded == CUSTOM and isinstance(detail, Mapping):
+        return custom_label({str(k): str(v) for k, v in detail.items()})
+    if recorded and str(recorded) not in refs and recorded != CUSTOM:
+        return str(recorded)
+    found = identify_variant(config.get("model") or {}, refs)
+    if found["variant"] == CUSTOM:
+        return custom_label(found["variant_detail"])
+    return str(found["variant"])
 
 
 # -- finding run folders ------------------------------------------------------------------------------------------
 
 
-def _read_run_config(path: Path) -> dict[str, Any] | None:
-    """The saved run config at ``path``, or None when the file is some other ``config.yaml``."""
+_RUN_KEYS = frozenset({"task_name", "model", "data"})
+
+
+@dataclass(frozen=True)
+class Unreadable:
+    """A folder that looks like a run folder but whose config cannot be read: it enters no table."""
+
+    path: Path
+    reason: str
+
+
+def _load_run_config(path: Path) -> tuple[dict[str, Any] | None, str]:
+    """(the saved run config at ``path`` or None, why not: empty when the file is some other ``config.yaml``)."""
     try:
         doc = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError):
-        return None
-    if isinstance(doc, dict) and {"task_name", "model", "data"} <= set(doc):
-        return doc
-    return None
+    except OSError as err:
+        return None, f"{RUN_CONFIG} cannot be read: {err.strerror or err}"
+    except yaml.YAMLError as err:
+        first = str(err).strip().splitlines()
+        return None, f"{RUN_CONFIG} does not parse as YAML: {' '.join(first[:1])}" + (
+            f" ({' '.join(first[-1].split())})" if len(first) > 1 else "")
+    if isinstance(doc, dict) and _RUN_KEYS <= set(doc):
+        return doc, ""
+    if isinstance(doc, dict) and _RUN_KEYS & set(doc):
+        return None, f"{RUN_CONFIG} lacks the key(s) {', '.join(sorted(_RUN_KEYS - set(doc)))} of a romni-train config"
+    return None, ""
 
 
-def find_run_dirs(paths: Iterable[str | os.PathLike]) -> list[Path]:
-    """Every run folder at or below ``paths`` (sorted, each once).
+def _read_run_config(path: Path) -> dict[str, Any] | None:
+    """The saved run config at ``path``, or None when the file is some other ``config.yaml`` or unreadable."""
+    return _load_run_config(path)[0]
+
+
+def _run_evidence(folder: Path, filenames: Sequence[str], dirnames: Sequence[str]) -> bool:
+    """Whether a folder holds what only a run writes (results, checkpoints, its CSV log)."""
+    return METRICS_FILE in filenames or "checkpoints" in dirnames or (folder / "csv" / "metrics.csv").is_file()
+
+
+def scan_run_dirs(paths: Iterable[str | os.PathLike]) -> tuple[list[Path], list[Unreadable]]:
+    """Every run folder at or below ``paths`` (sorted, each once), and the folders that look like runs but whose
+    config cannot be read: a ``config.yaml`` that does not parse, one with only some of a run config's keys, or a
+    folder with a run's results or checkpoints and no ``config.yaml`` (another file's ``config.yaml``, a dataset's,
+    is passed over in silence).
 
     Raises:
         FileNotFoundError: a given path does not exist.
     """
     found: dict[Path, None] = {}
+    unreadable: dict[Path, str] = {}
     for given in paths:
         root = Path(given).expanduser()
         if not root.exists():
             raise FileNotFoundError(f"{root}: no such run or sweep folder")
         for dirpath, dirnames, filenames in os.walk(root):
             here = Path(dirpath)
-            if RUN_CONFIG in filenames and _read_run_config(here / RUN_CONFIG) is not None:
-                found[here.resolve()] = None
-                dirnames[:] = []  # a run folder holds no further runs (its wandb/ and .hydra/ have config files)
+            reason = ""
+            if RUN_CONFIG in filenames:
+                config, reason = _load_run_config(here / RUN_CONFIG)
+                if config is not None:
+                    found[here.resolve()] = None
+                    dirnames[:] = []  # a run folder holds no further runs (its wandb/ and .hydra/ have config files)
+                    continue
+                if not reason and _run_evidence(here, filenames, dirnames):
+                    reason = f"{RUN_CONFIG} is not a romni-train run config (no task_name, model, data keys)"
+            elif _run_evidence(here, filenames, dirnames):
+                reason = f"no {RUN_CONFIG} (romni-train saves it before training): results or checkpoints only"
+            if reason:
+                unreadable.setdefault(here.resolve(), reason)
+                dirnames[:] = []
                 continue
             # Hidden folders (.hydra, caches) and wandb folders never hold runs.
             dirnames[:] = sorted(d for d in dirnames if not d.startswith(".") and d != "wandb")
-    return sorted(found, key=_natural_key)
+    return (sorted(found, key=_natural_key),
+            [Unreadable(p, r) for p, r in sorted(unreadable.items(), key=lambda item: _natural_key(item[0]))])
+
+
+def find_run_dirs(paths: Iterable[str | os.PathLike]) -> list[Path]:
+    """Every run folder at or below ``paths`` (sorted, each once); see :func:`scan_run_dirs`.
+
+    Raises:
+        FileNotFoundError: a given path does not exist.
+    """
+    return scan_run_dirs(paths)[0]
 
 
 def _natural_key(path: Path) -> tuple[tuple[int, int | str], ...]:
@@ -398,14 +464,14 @@ def _why_not_finished(run_dir: Path, config: Mapping[str, Any], wandb: WandbInfo
         "; ".join(notes)
 
 
-def read_run(run_dir: str | os.PathLike) -> RunRecord:
-    """Everything the report needs from one run folder."""
+def read_run(run_dir: str | os.PathLike, references: Mapping[str, Mapping[str, Any]] | None = None) -> RunRecord:
+    """Everything the report needs from one run folder (``references``: :func:`builtin_variant_models`)."""
     path = Path(run_dir)
     config = _read_run_config(path / RUN_CONFIG) or {}
     curves, last = read_csv_logs(csv_logs(path))
     wandb = read_wandb(path)
     record = RunRecord(path=path, config=config, status=UNFINISHED, curves=curves, images=newest_images(path),
-                       wandb=wandb)
+                       wandb=wandb, variant_row=run_variant(config, references) if config else "")
     if (path / TIMING_FILE).is_file():
         try:
             record.timing = dict(json.loads((path / TIMING_FILE).read_text()))
@@ -451,4 +517,11 @@ def read_run(run_dir: str | os.PathLike) -> RunRecord:
 
 def collect(paths: Iterable[str | os.PathLike]) -> list[RunRecord]:
     """The records of every run folder at or below ``paths``."""
-    return [read_run(p) for p in find_run_dirs(paths)]
+    return scan(paths)[0]
+
+
+def scan(paths: Iterable[str | os.PathLike]) -> tuple[list[RunRecord], list[Unreadable]]:
+    """The records of every run folder at or below ``paths``, and the folders whose config cannot be read."""
+    dirs, unreadable = scan_run_dirs(paths)
+    references = builtin_variant_models() if dirs else {}
+    return [read_run(p, references) for p in dirs], unreadable

@@ -299,10 +299,11 @@ def _qualitative_html(table: Table) -> str:
     return "\n".join(out)
 
 
-def _runs_html(runs: Sequence[RunRecord]) -> str:
-    out = ['<table class="num" id="runs"><tr><th>status</th><th>table</th><th>run folder</th><th>variant</th><th>C</th>'
-           '<th>stage</th><th>seed</th><th>code</th><th>recipe</th><th>lineage (parent)</th><th>metrics from</th>'
-           '<th>wandb (group / job type / tags)</th><th>note</th></tr>']
+def _runs_html(runs: Sequence[RunRecord], run_groups: Mapping[str, int] | None = None) -> str:
+    group_head = "<th>recipe group</th>" if run_groups else ""
+    out = ['<table class="num" id="runs"><tr><th>status</th><th>table</th>' + group_head
+           + '<th>run folder</th><th>variant</th><th>C</th><th>stage</th><th>seed</th><th>code</th><th>recipe</th>'
+           '<th>lineage (parent)</th><th>metrics from</th><th>wandb (group / job type / tags)</th><th>note</th></tr>']
     for run in runs:
         wb = run.wandb
         wandb_text = f"{wb.group} / {wb.job_type} / {', '.join(wb.tags)}" if wb is not None else "-"
@@ -312,7 +313,8 @@ def _runs_html(runs: Sequence[RunRecord]) -> str:
             if isinstance(lineage, dict) else str(lineage)
         out.append(f'<tr data-status="{_e(run.status)}" data-run="{_e(run.path)}">'
                    f'<td class="status-{_e(run.status)}">{_e(run.status)}</td><td>{_e(table_of(run) or "-")}</td>'
-                   f"<td>{_e(run.path)}</td>"
+                   + (f'<td data-kind="group">{_e(run_groups.get(str(run.path), "-"))}</td>' if run_groups else "")
+                   + f"<td>{_e(run.path)}</td>"
                    f"<td>{_e(run.variant)}</td><td>{_e(run.base_channel)}</td><td>{_e(run.stage)}</td>"
                    f"<td>{_e(run.seed)}</td><td>{_e(run.code)}</td>"
                    f'<td data-kind="recipe">{_e(recipe)}</td><td>{_e(parent)}</td>'
@@ -548,33 +550,64 @@ def _overlay_html(runs: Sequence[RunRecord]) -> str:
             + _e(", ".join(seeds)) + "). Hover a line for its run.</p>")
 
 
-def render_html(runs: Sequence[RunRecord], tables: Sequence[Table], paper: Mapping[tuple[str, str, str, str], float],
-                title: str, inputs: Sequence[str], stats: AblationStats | None = None,
-                finetune: Mapping[int, Mapping[str, Mapping[str, FinetuneEffect]]] | None = None) -> str:
-    """The dashboard as one HTML document."""
-    counts: dict[str, int] = {}
-    for run in runs:
-        counts[run.status] = counts.get(run.status, 0) + 1
-    warnings = [w for t in tables for w in t.warnings] + (stats.warnings if stats is not None else [])
-    parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">', f"<title>{_e(title)}</title>",
-             f"<style>{_CSS}</style>", f"<script>{_SCRIPT}</script>", "</head>",
-             f'<body data-runs="{len(runs)}">', f"<h1>{_e(title)}</h1>",
-             f'<p class="small">Generated {datetime.now():%Y-%m-%d %H:%M} from {_e(", ".join(inputs))}. '
-             f"{len(runs)} run folders: " + _e(", ".join(f"{n} {s}" for s, n in sorted(counts.items()))) + "</p>"]
-    if warnings:
-        parts.append('<h2>Warnings</h2><div id="warnings">' + "".join(f'<div class="warn">{_e(w)}</div>'
-                                                                       for w in warnings) + "</div>")
-    parts.append("<h2>Tables</h2>")
-    parts += [_table_html(t) for t in tables]
+def _unreadable_html(unreadable: Sequence[tuple[str, str]]) -> str:
+    rows = "".join(f'<tr data-unreadable="{_e(path)}"><td>{_e(path)}</td><td>{_e(why)}</td></tr>'
+                   for path, why in unreadable)
+    return f'<table class="num" id="unreadable"><tr><th>folder</th><th>why it is in no table</th></tr>{rows}</table>'
+
+
+def _group_parts(runs: Sequence[RunRecord], tables: Sequence[Table], stats: AblationStats | None,
+                 finetune: Mapping[int, Mapping[str, Mapping[str, FinetuneEffect]]] | None) -> list[str]:
+    parts = ["<h2>Tables</h2>", *(_table_html(t) for t in tables)]
     if stats is not None:
         parts += ["<h2>Ablation: what was resolved</h2>", _stats_html(stats), _bars_html(stats),
                   "<h2>Ablation: learning curves</h2>", _overlay_html(runs)]
     if finetune is not None:
         parts += ["<h2>Pretrain -&gt; finetune: what fine-tuning changed</h2>", _finetune_html(finetune)]
+    return parts
+
+
+def render_html(runs: Sequence[RunRecord], tables: Sequence[Table], paper: Mapping[tuple[str, str, str, str], float],
+                title: str, inputs: Sequence[str], stats: AblationStats | None = None,
+                finetune: Mapping[int, Mapping[str, Mapping[str, FinetuneEffect]]] | None = None,
+                groups: Sequence[tuple[str, Sequence[RunRecord], Sequence[Table], AblationStats | None,
+                                       Mapping[int, Mapping[str, Mapping[str, FinetuneEffect]]] | None]] = (),
+                warnings: Sequence[str] = (), unreadable: Sequence[tuple[str, str]] = (),
+                run_groups: Mapping[str, int] | None = None) -> str:
+    """The dashboard as one HTML document.
+
+    ``groups``: (title, runs, tables, stats, finetune) per recipe group; with more than one, each gets its own
+    section (``<section data-group>``) and ``tables`` / ``stats`` / ``finetune`` are unused. ``warnings``: the
+    report's own; ``unreadable``: (folder, why); ``run_groups``: run folder -> its group's number.
+    """
+    counts: dict[str, int] = {}
+    for run in runs:
+        counts[run.status] = counts.get(run.status, 0) + 1
+    several = len(groups) > 1
+    all_tables = [t for g in groups for t in g[2]] if several else list(tables)
+    all_stats = [g[3] for g in groups if g[3] is not None] if several else ([stats] if stats is not None else [])
+    found = [*warnings, *(w for t in all_tables for w in t.warnings), *(w for s in all_stats for w in s.warnings)]
+    parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">', f"<title>{_e(title)}</title>",
+             f"<style>{_CSS}</style>", f"<script>{_SCRIPT}</script>", "</head>",
+             f'<body data-runs="{len(runs)}" data-groups="{max(1, len(groups))}">', f"<h1>{_e(title)}</h1>",
+             f'<p class="small">Generated {datetime.now():%Y-%m-%d %H:%M} from {_e(", ".join(inputs))}. '
+             f"{len(runs)} run folders: " + _e(", ".join(f"{n} {s}" for s, n in sorted(counts.items()))) + "</p>"]
+    if found:
+        parts.append('<h2>Warnings</h2><div id="warnings">' + "".join(f'<div class="warn">{_e(w)}</div>'
+                                                                       for w in found) + "</div>")
+    if unreadable:
+        parts += ["<h2>Unreadable run folders</h2>", _unreadable_html(unreadable)]
+    if several:
+        for index, (heading, group_runs, group_tables, group_stats, group_finetune) in enumerate(groups, 1):
+            parts += [f'<section data-group="{index}"><h2 class="group">{_e(heading)}</h2>',
+                      *_group_parts(group_runs, group_tables, group_stats, group_finetune), "</section>"]
+    else:
+        parts += _group_parts(runs, tables, stats, finetune)
     parts += ["<h2>Inference time per frame</h2>", _runtime_html(runs, paper)]
     parts.append("<h2>Qualitative comparison</h2>")
-    parts += [_qualitative_html(t) for t in tables]
-    parts += ["<h2>Runs</h2>", _runs_html(runs), "<h2>Training and validation curves</h2>"]
+    parts += [_qualitative_html(t) for t in all_tables]
+    parts += ["<h2>Runs</h2>", _runs_html(runs, run_groups if several else None),
+              "<h2>Training and validation curves</h2>"]
     parts += [_curves_html(r) for r in runs]
     parts.append("</body></html>")
     return "\n".join(parts) + "\n"

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from typing import Any
 
-from romnistereo.report.collect import RunRecord, infer_variant
+from romnistereo.report.collect import RunRecord
 
 DATASETS = ("omnithings", "omnihouse", "sunny", "cloudy", "sunset")
 DATASET_TITLES = {"omnithings": "OmniThings", "omnihouse": "OmniHouse", "sunny": "Sunny", "cloudy": "Cloudy",
@@ -38,7 +38,7 @@ PAPER_MACHINE = "NVIDIA GTX 1080 Ti"
 ABLATION, MAIN = "ablation", "main"
 
 #: Config keys that legitimately differ between the runs of one table (the swept keys and per-run bookkeeping).
-IGNORED_KEYS = ("variant", "model.base_channel", "stage", "seed", "data.seed", "paths", "task_name", "group", "tags",
+IGNORED_KEYS = ("variant", "variant_detail", "model.base_channel", "stage", "seed", "data.seed", "paths", "task_name", "group", "tags",
                 "lineage", "run_name", "code", "resume", "overwrite", "init_from",
                 # derived from trainer / data / module keys, which warn themselves; a row names its deviations
                 "recipe",
@@ -179,7 +179,8 @@ def table_of(run: RunRecord) -> str | None:
     """``ablation``, ``main`` or None for a run that fits neither table.
 
     A run of a sweep goes to that sweep's table (``group`` ablation / main_table*); any other run by its config:
-    a non-full variant at C = 4 after pretraining -> ablation, the full model -> main table.
+    a non-full model (a built-in variant or a custom one) at C = 4 after pretraining -> ablation, the full model
+    -> main table.
     """
     group = str(run.group or "")
     if group == "ablation":
@@ -188,8 +189,8 @@ def table_of(run: RunRecord) -> str | None:
         return MAIN
     if run.variant == "full":
         return MAIN if run.base_channel in CHANNELS and run.stage in STAGES else None
-    if run.variant in dict(VARIANTS) and run.base_channel == 4 and run.stage == "pretrain":
-        return ABLATION
+    if run.base_channel == 4 and run.stage == "pretrain":
+        return ABLATION  # a built-in variant's row, or a row of its own for any other model
     return None
 
 
@@ -216,15 +217,14 @@ def build_ablation(runs: Sequence[RunRecord], paper: Mapping[tuple[str, str, str
     columns = [(d, m) for d in ABLATION_DATASETS for m in ABLATION_METRICS]
     mine = [r for r in runs if table_of(r) == ABLATION]
     rows = []
-    for key, title in VARIANTS:
+    # The paper's five rows, then one row per other model (a custom generator / context), never pooled with them.
+    others = list(dict.fromkeys(r.variant for r in mine if r.variant not in dict(VARIANTS)))
+    for key, title in [*VARIANTS, *((v, v) for v in others)]:
         row = Row(key, title, title, {c: Cell(paper=paper.get((ABLATION, title, *c))) for c in columns},
                   Runtime())
         _fill(row, [r for r in mine if r.variant == key])
         rows.append(row)
     table = Table(ABLATION, "Ablation study (Table III): C = 4, trained on OmniThings", columns, rows)
-    strays = [r for r in mine if r.variant not in dict(VARIANTS)]
-    table.warnings += [f"ablation table: {r.path}: variant {r.variant!r} is none of its rows; left out"
-                       for r in strays]
     table.warnings += list(config_warnings(table.runs, [*IGNORED_KEYS, *VARIANT_KEYS], "ablation table").values())
     table.warnings += _common_warnings(table.runs, "ablation table", expect_c=4)
     return table
@@ -338,10 +338,10 @@ def _common_warnings(runs: Sequence[RunRecord], where: str, expect_c: int | None
     if dirty:
         out.append(f"{where}: {len(dirty)} run(s) were made from a checkout with uncommitted changes (+dirty)")
     for run in runs:
-        inferred = infer_variant(run.config)
-        if run.config.get("variant") and run.config["variant"] != inferred:
-            out.append(f"{where}: {run.path}: variant key says {run.config['variant']!r} but the model settings "
-                       f"are those of {inferred!r}")
+        recorded = run.config.get("variant")
+        if recorded and recorded != run.variant and not (recorded == "custom" and run.variant.startswith("custom")):
+            out.append(f"{where}: {run.path}: variant key says {recorded!r} but the model settings "
+                       f"are those of {run.variant!r}; it is reported as {run.variant!r}")
         if expect_c is not None and run.base_channel != expect_c:
             out.append(f"{where}: {run.path}: C = {run.base_channel}, the paper's ablation uses C = {expect_c}")
     return out
@@ -478,17 +478,29 @@ def runs_markdown(runs: Sequence[RunRecord]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def report_markdown(runs: Sequence[RunRecord], tables: Sequence[Table], title: str) -> str:
-    """The whole report in Markdown: counts, warnings, both tables, the run list."""
+def report_markdown(runs: Sequence[RunRecord], tables: Sequence[Table], title: str,
+                    sections: Sequence[tuple[str, Sequence[Table]]] | None = None, warnings: Sequence[str] = (),
+                    unreadable: Sequence[tuple[str, str]] = ()) -> str:
+    """The whole report in Markdown: counts, warnings, the tables, the run list.
+
+    ``sections``: (title, tables) per recipe group when the runs follow several recipes (then ``tables`` is
+    unused); ``warnings``: the report's own (several recipes, unreadable folders); ``unreadable``: (folder, why).
+    """
     counts: dict[str, int] = {}
     for run in runs:
         counts[run.status] = counts.get(run.status, 0) + 1
     parts = [f"# {title}", "", f"{len(runs)} run folders: " + ", ".join(f"{n} {s}" for s, n in sorted(counts.items())),
              ""]
-    warnings = [w for t in tables for w in t.warnings]
-    if warnings:
-        parts += ["## Warnings", "", *(f"- {w}" for w in warnings), ""]
-    for table in tables:
-        parts += [table_markdown(table), ""]
+    groups = list(sections) if sections else [("", tables)]
+    found = [*warnings, *(w for _, group in groups for t in group for w in t.warnings)]
+    if found:
+        parts += ["## Warnings", "", *(f"- {w}" for w in found), ""]
+    if unreadable:
+        parts += ["## Unreadable run folders", "", *(f"- `{path}`: {why}" for path, why in unreadable), ""]
+    for heading, group in groups:
+        if heading:
+            parts += [f"## {heading}", ""]
+        for table in group:
+            parts += [table_markdown(table), ""]
     parts += ["## Runs", "", runs_markdown(runs)]
     return "\n".join(parts)
