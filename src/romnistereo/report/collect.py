@@ -23,7 +23,7 @@ from typing import Any
 
 import yaml
 
-from romnistereo.training.variants import CUSTOM, builtin_variant_models, identify_variant
+from romnistereo.training.variants import CUSTOM, VARIANT_PARTS, builtin_variant_models, identify_variant
 
 METRICS = (">1", ">3", ">5", "MAE", "RMS")
 RUN_CONFIG = "config.yaml"
@@ -152,8 +152,10 @@ def infer_variant(config: Mapping[str, Any], references: Mapping[str, Mapping[st
 
 
 def custom_label(detail: Mapping[str, Any]) -> str:
-    """The row of a custom model: ``custom (volume_generator=..., context=...)``; one row per distinct detail."""
-    return f"{CUSTOM} (" + ", ".join(f"{k}={v}" for k, v in detail.items()) + ")"
+    """The row of a custom model: ``custom (volume_generator=..., context=...)``; one row per distinct detail
+    (its parts in a fixed order, however the file orders them)."""
+    order = [*(k for k in VARIANT_PARTS if k in detail), *sorted(k for k in detail if k not in VARIANT_PARTS)]
+    return f"{CUSTOM} (" + ", ".join(f"{k}={detail[k]}" for k in order) + ")"
 
 
 def run_variant(config: Mapping[str, Any], references: Mapping[str, Mapping[str, Any]] | None = None) -> str:
