@@ -80,7 +80,8 @@ def test_a_model_of_no_variant_is_custom_with_its_parts_named() -> None:
                                         "context": "romnistereo.model.AdaptiveContext"}
     # One extra argument is enough.
     cfg = compose_train("+model.context.scale=2.0")
-    assert identify_variant(cfg.model, refs)["variant_detail"]["context"] == "romnistereo.model.AdaptiveContext(scale=2.0)"
+    detail = identify_variant(cfg.model, refs)["variant_detail"]
+    assert detail["context"] == "romnistereo.model.AdaptiveContext(scale=2.0)"
 
 
 def test_describe_part() -> None:

@@ -4,6 +4,10 @@ Writes into DIR: ``report.md`` (tables, warnings, every run with its status), ``
 ``ablation.tex`` / ``main_table.tex`` (LaTeX tabulars), ``index.html`` (a self-contained dashboard: open it
 offline), ``report.json`` (the numbers the page shows: the ablation's statistics, the constant predictor, the
 paper's numbers, every run) and ``runs.json`` (what was read from every run folder).
+
+Runs of different recipes (:mod:`romnistereo.report.groups`) are never averaged or compared together: each recipe
+group gets its own tables and statistics (report.json ``groups``; the top-level numbers are the largest group's).
+Folders that look like runs but whose config cannot be read are listed (``unreadable``) and counted nowhere else.
 """
 
 from __future__ import annotations

@@ -199,9 +199,10 @@ def _load_run_config(path: Path) -> tuple[dict[str, Any] | None, str]:
     except OSError as err:
         return None, f"{RUN_CONFIG} cannot be read: {err.strerror or err}"
     except yaml.YAMLError as err:
-        first = str(err).strip().splitlines()
-        return None, f"{RUN_CONFIG} does not parse as YAML: {' '.join(first[:1])}" + (
-            f" ({' '.join(first[-1].split())})" if len(first) > 1 else "")
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(err, "problem", None) or str(err).strip().splitlines()[0]
+        return None, f"{RUN_CONFIG} does not parse as YAML: {problem}{where}"
     if isinstance(doc, dict) and _RUN_KEYS <= set(doc):
         return doc, ""
     if isinstance(doc, dict) and _RUN_KEYS & set(doc):

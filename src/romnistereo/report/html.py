@@ -1,6 +1,7 @@
 """A self-contained HTML dashboard: one file, images as base64 data URIs, curves as inline SVG, no network.
 
-Sections: warnings, the two tables (ours / paper / difference or the deviations from the paper's recipe, run time
+Sections: warnings, unreadable run folders, then per recipe group (one section each when the runs follow several
+recipes) the two tables (ours / paper / difference or the deviations from the paper's recipe, run time
 beside the paper's), the ablation's statistics per dataset (mean +- std (n), difference to the full model with its
 interval, verdict, Kendall's tau), the ablation's learning curves overlaid (train loss, validation MAE, learning
 rate), inference time per run, a qualitative figure per table (the runs' newest validation figures, one row per

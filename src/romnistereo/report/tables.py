@@ -38,7 +38,8 @@ PAPER_MACHINE = "NVIDIA GTX 1080 Ti"
 ABLATION, MAIN = "ablation", "main"
 
 #: Config keys that legitimately differ between the runs of one table (the swept keys and per-run bookkeeping).
-IGNORED_KEYS = ("variant", "variant_detail", "model.base_channel", "stage", "seed", "data.seed", "paths", "task_name", "group", "tags",
+IGNORED_KEYS = ("variant", "variant_detail", "model.base_channel", "stage",
+                "seed", "data.seed", "paths", "task_name", "group", "tags",
                 "lineage", "run_name", "code", "resume", "overwrite", "init_from",
                 # derived from trainer / data / module keys, which warn themselves; a row names its deviations
                 "recipe",

@@ -22,6 +22,7 @@ from typing import Any
 
 from hydra import compose, initialize_config_module
 from hydra.core.global_hydra import GlobalHydra
+from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 
 CUSTOM = "custom"
@@ -61,7 +62,13 @@ def builtin_variant_models() -> dict[str, dict[str, Any]]:
     count as built-in there); elsewhere the packaged configs (``pkg://romnistereo.conf``).
     """
     if GlobalHydra.instance().is_initialized():
-        return _compose_variants()
+        try:
+            found = _compose_variants()
+            if found:
+                return found
+        except (HydraException, OSError) as err:  # an app whose search path lacks model/ or variant/
+            _log.warning("variant options not composable from this app's config path (%s); using the packaged ones",
+                         " ".join(str(err).split()))
     return copy.deepcopy(_packaged_variant_models())
 
 
