@@ -103,7 +103,8 @@ def _lineage(run: RunRecord) -> Any:
 def _run_summary(run: RunRecord) -> dict[str, object]:
     return {"path": str(run.path), "status": run.status, "reason": run.reason, "table": table_of(run),
             "task_name": run.task_name,
-            "variant": run.variant, "variant_detail": run.config.get("variant_detail"), "C": run.base_channel, "stage": run.stage, "seed": run.seed, "group": run.group,
+            "variant": run.variant, "variant_detail": run.config.get("variant_detail"),
+            "C": run.base_channel, "stage": run.stage, "seed": run.seed, "group": run.group,
             "code": run.code, "recipe": {**run.recipe, "paper": run.paper_recipe, "deviations": run.deviations},
             "lineage": _lineage(run), "metrics_source": run.metrics_source, "metrics": run.metrics,
             "timing": run.timing,
