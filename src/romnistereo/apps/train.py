@@ -52,6 +52,7 @@ from romnistereo.training.module import RomniStereoModule, check_module_config
 from romnistereo.training.precision import apply_precision, precision_plugin
 from romnistereo.training.recipe import recipe_record
 from romnistereo.training.resume import check_resume_config, record_resume, resume_arguments
+from romnistereo.training.variants import recorded_variant
 
 METRICS_FILE = "metrics.json"
 TIMING_FILE = "timing.json"
@@ -181,6 +182,7 @@ def save_run_config(cfg: DictConfig, run_dir: Path, lineage: dict[str, Any] | No
     doc = OmegaConf.to_container(cfg, resolve=True)
     assert isinstance(doc, dict)
     doc["code"] = code_version()  # lets romni-report flag runs of one table made by different code
+    doc.update(recorded_variant(doc.get("model") or {}, doc.get("variant")))  # from the model, not the key
     if recipe is not None:
         doc["recipe"] = recipe
     if lineage is not None:
