@@ -100,6 +100,28 @@ def test_fp16_mixed_precision_key_on_cuda(tiny_dataset: Callable[..., Path], tmp
     assert saved["trainer"]["precision"] == "16-mixed" and saved["model"]["mixed_precision"] is True
 
 
+def test_fp16_mixed_survives_a_skipped_step_on_cuda(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
+    """precision=fp16-mixed with module.nonfinite_loss=skip through romni-train's trainer: the NaN step keeps the
+    weights, the gradient scaler backs off once, and the steps after it train."""
+    from test_runs_ddp import weight_changes
+
+    trace = tmp_path / "weights.jsonl"
+    cfg = compose_tiny_train(tiny_dataset().parent, tmp_path / "run", "trainer=gpu", "trainer.max_steps=3",
+                             "trainer.log_every_n_steps=1", "test=false", "precision=fp16-mixed",
+                             "module.nonfinite_loss=skip", "+callbacks.nan._target_=test_runs_ddp.NaNOnRank",
+                             "+callbacks.nan.rank=0", "+callbacks.trace._target_=test_runs_ddp.WeightTrace",
+                             f"+callbacks.trace.path={trace}")
+    with pytest.warns(UserWarning, match="skipping the update: non-finite training loss nan at global step 1"):
+        run_dir = train_app.run(cfg)
+    assert weight_changes(trace) == [False, True]  # batch 1 (NaN) kept batch 0's weights, batch 2 trained
+    ckpt = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert ckpt["global_step"] == 3
+    assert {int(s["step"]) for s in ckpt["optimizer_states"][0]["state"].values()} == {2}  # 2 AdamW updates
+    scaler = ckpt["RegionalMixedPrecision"]
+    # GradScaler's initial scale, backed off once (a genuine fp16 overflow in the other steps would halve it again).
+    assert scaler["scale"] <= 2.0 ** 16 * scaler["backoff_factor"]
+
+
 @pytest.mark.skipif(torch.cuda.device_count() < 2, reason="DDP over GPUs needs two CUDA devices")
 def test_ddp_on_two_gpus(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
     exe = shutil.which("romni-train") or str(Path(sys.executable).parent / "romni-train")

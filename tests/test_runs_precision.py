@@ -97,3 +97,29 @@ def test_old_configs_with_the_model_keys_keep_loading(tmp_path: Path) -> None:
     assert loaded.net.mixed_precision is True
     net, spec = load_for_inference(path, device="cpu")
     assert net.mixed_precision is True and spec.num_invdepth == TINY_N
+
+
+def test_fp16_scaler_survives_a_skipped_step(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
+    """module.nonfinite_loss=skip under fp16-mixed's GradScaler (a real one, on the CPU): the NaN step keeps the
+    weights and AdamW's state, goes through the scaler (its scale backs off once) and the next steps train."""
+    from romnistereo.data.datamodule import OmniMVSDataModule
+
+    from conftest import TINY_EQUI
+    from test_runs_ddp import NaNOnRank, WeightTrace, weight_changes
+
+    root = tiny_dataset().parent  # 3 training frames
+    dm = OmniMVSDataModule(root, ["tiny"], ["tiny"], equirect_size=TINY_EQUI, num_invdepth=TINY_N, augment=False,
+                           num_workers=0, val_fraction=0.25)
+    module = RomniStereoModule(net=_cfg("model.iters=2").model, train_iters=2, eval_iters=2, nonfinite_loss="skip")
+    trace = tmp_path / "weights.jsonl"
+    trainer = L.Trainer(accelerator="cpu", devices=1, plugins=[precision_plugin("16-mixed", "cpu")], max_steps=3,
+                        gradient_clip_val=1.0, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False, limit_val_batches=0,
+                        callbacks=[NaNOnRank(rank=0, batch_idx=1), WeightTrace(str(trace))])
+    with pytest.warns(UserWarning, match="skipping the update: non-finite training loss nan at global step 1"):
+        trainer.fit(module, datamodule=dm)
+    assert trainer.global_step == 3
+    assert weight_changes(trace) == [False, True]  # batch 1 kept batch 0's weights, batch 2 trained
+    scaler = trainer.precision_plugin.scaler
+    assert scaler.get_scale() == 2.0 ** 16 * scaler.get_backoff_factor()
+    assert {int(s["step"]) for s in trainer.optimizers[0].state.values()} == {2}

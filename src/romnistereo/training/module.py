@@ -87,7 +87,8 @@ class RomniStereoModule(L.LightningModule):
             schedule). Longer than the run: the rate is still high when the run stops (short CPU budgets).
         loss_gamma: sequence-loss decay (0.9).
         train_iters, eval_iters: recurrent iterations in training and in validation/test/predict (12, 12).
-        nonfinite_loss: 'raise' stops the run naming the step and frames; 'skip' drops that step's update.
+        nonfinite_loss: 'raise' stops the run naming the step and frames; 'skip' drops that step's update (on every
+            rank together; under fp16-mixed through the gradient scaler, which also halves its scale).
         freeze_bn: keep BatchNorm statistics fixed (the official ``--fix_bn``).
         data_spec: what the network was trained on (``equirect_size``, ``num_invdepth``, ``phi_deg``,
             ``use_rgb``), kept in the checkpoint so that evaluation and prediction default to it.
@@ -222,19 +223,25 @@ class RomniStereoModule(L.LightningModule):
         loss = sequence_loss(preds, gt, valid, gamma=self.hparams.loss_gamma)
         if not self._all_ranks_finite(loss):
             frames = [f"{d}/{int(f):05d}" for d, f in zip(self._datasets(batch), batch["frame"])]
-            value = f"{float(loss)}" if not torch.isfinite(loss) else "on another rank"
+            value = f"{float(loss.detach())}" if not torch.isfinite(loss) else "on another rank"
             message = f"non-finite training loss {value} at global step {self.global_step} on frames {frames}"
             if self.hparams.nonfinite_loss == "raise":
                 raise NonFiniteLossError(message + "; set module.nonfinite_loss=skip to skip such steps")
             if self._world_size() == 1:
                 rank_zero_warn(f"skipping the update: {message}")
-                return None
-            if not torch.isfinite(loss):
+            elif not torch.isfinite(loss):
                 _warn_any_rank(f"skipping the update on every rank: {message}")
+            if self._grad_scaler() is not None:
+                # fp16-mixed: the skip goes through the gradient scaler, as a non-finite loss does in the official
+                # training: non-finite gradients on every rank make GradScaler.step drop the update and update()
+                # lower the scale, so that the scaler's per-step state (unscale_, step, update) stays consistent.
+                return self._parameter_sum() * float("nan")
+            if self._world_size() == 1:
+                return None
             # Lightning refuses a None step under DDP: every rank back-propagates an exact zero (so the gradient
             # all-reduce completes) and on_before_optimizer_step drops the update on every rank.
             self._skip_update = True
-            return sum((p.sum() for p in self.parameters() if p.requires_grad), torch.zeros((), device=self.device)) * 0.0
+            return self._parameter_sum() * 0.0
         bs = batch["images"].shape[0]
         self.log("train/loss", loss, prog_bar=True, batch_size=bs)
         with torch.no_grad():
@@ -250,6 +257,16 @@ class RomniStereoModule(L.LightningModule):
         if self._world_size() > 1:
             return bool(self.trainer.strategy.reduce_boolean_decision(finite, all=True))
         return finite
+
+    def _parameter_sum(self) -> Tensor:
+        """The sum of every trainable parameter: a scalar whose backward pass reaches each of them."""
+        return sum((p.sum() for p in self.parameters() if p.requires_grad), torch.zeros((), device=self.device))
+
+    def _grad_scaler(self) -> torch.amp.GradScaler | None:
+        """The trainer's gradient scaler (fp16-mixed), None without one or outside a trainer."""
+        if self._trainer is None:
+            return None
+        return getattr(self.trainer.precision_plugin, "scaler", None)
 
     def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
         if getattr(self, "_skip_update", False):
