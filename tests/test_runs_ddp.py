@@ -15,6 +15,7 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
+import yaml
 from torch import nn
 
 TESTS = Path(__file__).resolve().parent
@@ -93,6 +94,11 @@ def test_one_rank_nonfinite_skips_on_every_rank(tiny_dataset: Callable[..., Path
     assert ckpt["global_step"] == 4  # 4 batches per rank: the skipped one counts as a step without an update
     # One update was dropped: AdamW's per-parameter step count is the 3 updates made.
     assert {int(s["step"]) for s in ckpt["optimizer_states"][0]["state"].values()} == {3}
+    # The record of the two processes as the trainer ran them: 2 frames per step (gloo DDP, no BatchNorm sync).
+    recipe = yaml.safe_load((run_dir / "config.yaml").read_text())["recipe"]
+    assert recipe["batch"] == {"per_device": 1, "world_size": 2, "accumulate_grad_batches": 1, "global": 2,
+                               "paper": 1}
+    assert {"batch", "world size"} <= set(recipe["deviations"]) and "batchnorm" not in recipe["deviations"]
 
 
 def test_fp16_scaler_skip_on_every_rank_keeps_training(tiny_dataset: Callable[..., Path],

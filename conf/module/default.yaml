@@ -9,3 +9,6 @@ train_iters: ${model.iters}
 eval_iters: ${model.iters}
 nonfinite_loss: raise    # raise | skip
 freeze_bn: false
+# null: lr is the peak rate at any global batch; sqrt | linear: lr is the rate of the official one frame per step,
+# scaled by sqrt(global batch) or the global batch (trainer=ddp_paper sets sqrt; recorded as recipe.scaling)
+lr_scaling: null

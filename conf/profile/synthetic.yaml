@@ -35,6 +35,11 @@ data:
   train_sets: ${oc.select:profile.train_sets.${oc.select:stage,pretrain},${profile.train_sets.pretrain}}
   test_sets: [omnithings, omnihouse, sunny, cloudy, sunset]
   num_workers: 0               # one process per job: loading a 1/8-size frame is a few % of a step
+  # Each preset swept with its own grids, as sweeps/README.md's synthetic tables ran (the paper experiments sweep
+  # with the first set's; a synthetic fine-tune records the deviation `grids`).
+  shared_grids: null
+# CPU runs: fp32 (the paper experiments' fp16-mixed is CUDA only; recorded as the deviation `precision`).
+precision: fp32
 model:
   iters: 6                     # train and test: at 12 iterations half the steps fit (recorded as a deviation)
   # Keep every activation: at 1/8 size a step holds a few hundred MB either way, and recomputing the extractor in

@@ -101,8 +101,9 @@ def validate_config(cfg: DictConfig) -> None:
         if trainer:
             by_user = any(o.split("=", 1)[0].lstrip("+~") == "trainer" for o in _task_overrides())
             chosen = f"trainer={trainer}" if by_user else f"experiment={experiment} chose trainer={trainer}"
+        fp16 = " precision=fp32" if str(cfg.get("precision")) == "fp16-mixed" else ""  # fp16-mixed is CUDA only
         raise TrainConfigError(f"{chosen}, but this machine has no CUDA GPU (torch.cuda.is_available() is False); "
-                               "override trainer=cpu to run it on the CPU")
+                               f"override trainer=cpu{fp16} to run it on the CPU")
     apply_precision(cfg)
 
 
@@ -300,7 +301,8 @@ def _run(cfg: DictConfig) -> tuple[Path, dict[str, float]]:
         lineage = (yaml.safe_load((run_dir / RUN_CONFIG).read_text()) or {}).get("lineage")
     trainer = build_trainer(cfg)
     if trainer.is_global_zero:
-        save_run_config(cfg, run_dir, lineage, recipe_record(cfg, datamodule, _hydra_choice("experiment")))
+        save_run_config(cfg, run_dir, lineage,
+                        recipe_record(cfg, datamodule, _hydra_choice("experiment"), world_size=trainer.world_size))
         if lineage is not None:
             for logger in trainer.loggers:
                 logger.log_hyperparams({"lineage/parent_checkpoint": lineage["parent_checkpoint"],

@@ -19,6 +19,7 @@ from romnistereo.accel import accelerate
 from romnistereo.metrics import OmniMVSMetrics
 from romnistereo.model.loss import sequence_loss
 from romnistereo.training.network import build_network
+from romnistereo.training.recipe import LR_SCALING_RULES, scaled_lr
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +91,9 @@ class RomniStereoModule(L.LightningModule):
         nonfinite_loss: 'raise' stops the run naming the step and frames; 'skip' drops that step's update (on every
             rank together; under fp16-mixed through the gradient scaler, which also halves its scale).
         freeze_bn: keep BatchNorm statistics fixed (the official ``--fix_bn``).
+        lr_scaling: None: ``lr`` is the peak rate whatever the global batch; ``sqrt`` / ``linear``: ``lr`` is the
+            paper's rate for one frame per step, and the peak is ``lr`` x sqrt(global batch) / x global batch
+            (per-device batch x world size x gradient accumulation, as the trainer runs it).
         data_spec: what the network was trained on (``equirect_size``, ``num_invdepth``, ``phi_deg``,
             ``use_rgb``), kept in the checkpoint so that evaluation and prediction default to it.
     """
@@ -108,15 +112,18 @@ class RomniStereoModule(L.LightningModule):
         nonfinite_loss: str = "raise",
         freeze_bn: bool = False,
         data_spec: Mapping[str, Any] | None = None,
+        lr_scaling: str | None = None,
     ) -> None:
         super().__init__()
         if nonfinite_loss not in ("raise", "skip"):
             raise ValueError(f"nonfinite_loss must be 'raise' or 'skip', got {nonfinite_loss!r}")
+        if lr_scaling is not None and lr_scaling not in LR_SCALING_RULES:
+            raise ValueError(f"module.lr_scaling={lr_scaling}: expected null, {' or '.join(LR_SCALING_RULES)}")
         net_cfg = OmegaConf.to_container(net, resolve=True) if isinstance(net, DictConfig) else dict(net)
         self.save_hyperparameters({"net": net_cfg, "lr": lr, "weight_decay": weight_decay, "eps": eps,
                                    "pct_start": pct_start, "schedule_steps": schedule_steps, "loss_gamma": loss_gamma,
                                    "train_iters": train_iters, "eval_iters": eval_iters, "nonfinite_loss": nonfinite_loss, "freeze_bn": freeze_bn,
-                                   "data_spec": dict(data_spec or {})})
+                                   "data_spec": dict(data_spec or {}), "lr_scaling": lr_scaling})
         self.net, self.backend = build_network(net_cfg)
         #: The accelerations applied to the network for the device it runs on (see ``backend``).
         self.accelerations: list[str] = []
@@ -347,12 +354,22 @@ class RomniStereoModule(L.LightningModule):
 
     # -- optimisation ----------------------------------------------------------------------------------------
 
+    def global_batch(self) -> int:
+        """Frames per optimiser step: per-device batch x world size x ``accumulate_grad_batches``."""
+        per_device = int(getattr(self.trainer.datamodule, "batch_size", None) or 1)
+        return per_device * int(self.trainer.world_size) * int(self.trainer.accumulate_grad_batches)
+
+    def peak_lr(self) -> float:
+        """The one-cycle's peak rate: ``lr``, scaled to the global batch under ``lr_scaling``."""
+        return scaled_lr(self.hparams.lr, self.hparams.get("lr_scaling"), self.global_batch())
+
     def configure_optimizers(self) -> dict[str, Any]:
-        opt = torch.optim.AdamW(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay,
+        peak = self.peak_lr()
+        opt = torch.optim.AdamW(self.parameters(), lr=peak, weight_decay=self.hparams.weight_decay,
                                 eps=self.hparams.eps)
         # The official schedule runs 100 steps past the last one so the rate never reaches exactly 0.
         steps = self.hparams.get("schedule_steps")
         total = int(steps if steps is not None else self.trainer.estimated_stepping_batches) + 100
-        sched = torch.optim.lr_scheduler.OneCycleLR(opt, self.hparams.lr, total, pct_start=self.hparams.pct_start,
+        sched = torch.optim.lr_scheduler.OneCycleLR(opt, peak, total, pct_start=self.hparams.pct_start,
                                                     cycle_momentum=False, anneal_strategy="linear")
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}

@@ -76,8 +76,9 @@ def apply_precision(cfg: DictConfig, cuda_available: bool | None = None) -> str:
         accelerator = str(cfg.trainer.get("accelerator", "auto"))
         has_cuda = torch.cuda.is_available() if cuda_available is None else cuda_available
         if accelerator == "cpu" or not has_cuda:
-            raise PrecisionError("precision=fp16-mixed needs a CUDA device (trainer=gpu); on the CPU use "
-                                 "precision=fp32 or precision=bf16")
+            raise PrecisionError("precision=fp16-mixed needs a CUDA device (trainer=gpu); on the CPU override "
+                                 "precision=fp32 (or precision=bf16; the recipe records the deviation precision). "
+                                 "fp16-mixed is the official training's, the default of experiment=pretrain|finetune")
     with open_dict(cfg):
         cfg.precision = name
         cfg.trainer.precision = trainer_precision
