@@ -81,6 +81,8 @@ def configured_world_size(trainer_cfg: DictConfig) -> int:
     devices = trainer_cfg.get("devices", 1)
     if isinstance(devices, (list, tuple)) or OmegaConf.is_list(devices):
         count = len(devices)
+    elif isinstance(devices, str) and "," in devices:  # GPU indices, "0,1"
+        count = len([d for d in devices.split(",") if d.strip()])
     elif str(devices) in ("-1", "auto"):
         gpu = str(trainer_cfg.get("accelerator", "cpu")) in ("gpu", "cuda", "auto")
         count = max(1, torch.cuda.device_count()) if gpu else 1
