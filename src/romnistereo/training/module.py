@@ -22,6 +22,7 @@ from romnistereo.geometry import ConfigError
 from romnistereo.metrics import OmniMVSMetrics
 from romnistereo.model.loss import sequence_loss
 from romnistereo.training.network import build_network
+from romnistereo.training.recipe import LR_SCALING_RULES, scaled_lr
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +77,7 @@ _MODULE_KEYS: dict[str, tuple[Any, str]] = {
     "eval_iters": (lambda v: _is_whole(v) and v >= 1, "a whole number >= 1"),
     "nonfinite_loss": (lambda v: v in ("raise", "skip"), "raise or skip"),
     "freeze_bn": (lambda v: isinstance(v, bool), "true or false"),
+    "lr_scaling": (lambda v: v is None or v in LR_SCALING_RULES, "null, sqrt or linear"),
 }
 
 
@@ -149,8 +151,12 @@ class RomniStereoModule(L.LightningModule):
             schedule). Longer than the run: the rate is still high when the run stops (short CPU budgets).
         loss_gamma: sequence-loss decay (0.9).
         train_iters, eval_iters: recurrent iterations in training and in validation/test/predict (12, 12).
-        nonfinite_loss: 'raise' stops the run naming the step and frames; 'skip' drops that step's update.
+        nonfinite_loss: 'raise' stops the run naming the step and frames; 'skip' drops that step's update (on every
+            rank together; under fp16-mixed through the gradient scaler, which also halves its scale).
         freeze_bn: keep BatchNorm statistics fixed (the official ``--fix_bn``).
+        lr_scaling: None: ``lr`` is the peak rate whatever the global batch; ``sqrt`` / ``linear``: ``lr`` is the
+            paper's rate for one frame per step, and the peak is ``lr`` x sqrt(global batch) / x global batch
+            (per-device batch x world size x gradient accumulation, as the trainer runs it).
         data_spec: what the network was trained on (``equirect_size``, ``num_invdepth``, ``phi_deg``,
             ``use_rgb``), kept in the checkpoint so that evaluation and prediction default to it.
     """
@@ -169,15 +175,18 @@ class RomniStereoModule(L.LightningModule):
         nonfinite_loss: str = "raise",
         freeze_bn: bool = False,
         data_spec: Mapping[str, Any] | None = None,
+        lr_scaling: str | None = None,
     ) -> None:
         super().__init__()
         if nonfinite_loss not in ("raise", "skip"):
             raise ValueError(f"nonfinite_loss must be 'raise' or 'skip', got {nonfinite_loss!r}")
+        if lr_scaling is not None and lr_scaling not in LR_SCALING_RULES:
+            raise ValueError(f"module.lr_scaling={lr_scaling}: expected null, {' or '.join(LR_SCALING_RULES)}")
         net_cfg = OmegaConf.to_container(net, resolve=True) if isinstance(net, DictConfig) else dict(net)
         self.save_hyperparameters({"net": net_cfg, "lr": lr, "weight_decay": weight_decay, "eps": eps,
                                    "pct_start": pct_start, "schedule_steps": schedule_steps, "loss_gamma": loss_gamma,
                                    "train_iters": train_iters, "eval_iters": eval_iters, "nonfinite_loss": nonfinite_loss, "freeze_bn": freeze_bn,
-                                   "data_spec": dict(data_spec or {})})
+                                   "data_spec": dict(data_spec or {}), "lr_scaling": lr_scaling})
         self.net, self.backend = build_network(net_cfg)
         #: The accelerations applied to the network for the device it runs on (see ``backend``).
         self.accelerations: list[str] = []
@@ -302,19 +311,25 @@ class RomniStereoModule(L.LightningModule):
         loss = sequence_loss(preds, gt, valid, gamma=self.hparams.loss_gamma)
         if not self._all_ranks_finite(loss):
             frames = [f"{d}/{int(f):05d}" for d, f in zip(self._datasets(batch), batch["frame"])]
-            value = f"{float(loss)}" if not torch.isfinite(loss) else "on another rank"
+            value = f"{float(loss.detach())}" if not torch.isfinite(loss) else "on another rank"
             message = f"non-finite training loss {value} at global step {self.global_step} on frames {frames}"
             if self.hparams.nonfinite_loss == "raise":
                 raise NonFiniteLossError(message + "; set module.nonfinite_loss=skip to skip such steps")
             if self._world_size() == 1:
                 rank_zero_warn(f"skipping the update: {message}")
-                return None
-            if not torch.isfinite(loss):
+            elif not torch.isfinite(loss):
                 _warn_any_rank(f"skipping the update on every rank: {message}")
+            if self._grad_scaler() is not None:
+                # fp16-mixed: the skip goes through the gradient scaler, as a non-finite loss does in the official
+                # training: non-finite gradients on every rank make GradScaler.step drop the update and update()
+                # lower the scale, so that the scaler's per-step state (unscale_, step, update) stays consistent.
+                return self._parameter_sum() * float("nan")
+            if self._world_size() == 1:
+                return None
             # Lightning refuses a None step under DDP: every rank back-propagates an exact zero (so the gradient
             # all-reduce completes) and on_before_optimizer_step drops the update on every rank.
             self._skip_update = True
-            return sum((p.sum() for p in self.parameters() if p.requires_grad), torch.zeros((), device=self.device)) * 0.0
+            return self._parameter_sum() * 0.0
         bs = batch["images"].shape[0]
         self.log("train/loss", loss, prog_bar=True, batch_size=bs)
         with torch.no_grad():
@@ -330,6 +345,16 @@ class RomniStereoModule(L.LightningModule):
         if self._world_size() > 1:
             return bool(self.trainer.strategy.reduce_boolean_decision(finite, all=True))
         return finite
+
+    def _parameter_sum(self) -> Tensor:
+        """The sum of every trainable parameter: a scalar whose backward pass reaches each of them."""
+        return sum((p.sum() for p in self.parameters() if p.requires_grad), torch.zeros((), device=self.device))
+
+    def _grad_scaler(self) -> torch.amp.GradScaler | None:
+        """The trainer's gradient scaler (fp16-mixed), None without one or outside a trainer."""
+        if self._trainer is None:
+            return None
+        return getattr(self.trainer.precision_plugin, "scaler", None)
 
     def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
         if getattr(self, "_skip_update", False):
@@ -411,12 +436,22 @@ class RomniStereoModule(L.LightningModule):
 
     # -- optimisation ----------------------------------------------------------------------------------------
 
+    def global_batch(self) -> int:
+        """Frames per optimiser step: per-device batch x world size x ``accumulate_grad_batches``."""
+        per_device = int(getattr(self.trainer.datamodule, "batch_size", None) or 1)
+        return per_device * int(self.trainer.world_size) * int(self.trainer.accumulate_grad_batches)
+
+    def peak_lr(self) -> float:
+        """The one-cycle's peak rate: ``lr``, scaled to the global batch under ``lr_scaling``."""
+        return scaled_lr(self.hparams.lr, self.hparams.get("lr_scaling"), self.global_batch())
+
     def configure_optimizers(self) -> dict[str, Any]:
-        opt = torch.optim.AdamW(self.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay,
+        peak = self.peak_lr()
+        opt = torch.optim.AdamW(self.parameters(), lr=peak, weight_decay=self.hparams.weight_decay,
                                 eps=self.hparams.eps)
         # The official schedule runs 100 steps past the last one so the rate never reaches exactly 0.
         steps = self.hparams.get("schedule_steps")
         total = int(steps if steps is not None else self.trainer.estimated_stepping_batches) + 100
-        sched = torch.optim.lr_scheduler.OneCycleLR(opt, self.hparams.lr, total, pct_start=self.hparams.pct_start,
+        sched = torch.optim.lr_scheduler.OneCycleLR(opt, peak, total, pct_start=self.hparams.pct_start,
                                                     cycle_momentum=False, anneal_strategy="linear")
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
