@@ -24,5 +24,5 @@ mixed_precision: false       # CUDA fp16 autocast as the official code; no effec
 precision: fp32              # fp32 | bf16 (autocast convs/matmuls to bfloat16, CPU or CUDA; fast only with bf16 units). romni-train: set by precision=
 zero_beyond_last_plane: true # official context lookup quirk (zeros at/after the last plane); false = clamped
 seam_padding: zeros          # zeros (official) | circular (wrap the panorama's left/right seam)
-recompute: light             # training memory: none | light | cheap | all (what the backward pass recomputes; same gradients; memory and speed of each: BENCHMARKS.md)
+recompute: light             # training memory: none | light | cheap | all (what the backward pass recomputes; same gradients; light's memory and speed: BENCHMARKS.md)
 backend: auto               # auto: apply every acceleration of romnistereo.accel that supports the device and dtype | reference: the plain network of romnistereo.model
