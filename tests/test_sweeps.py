@@ -158,8 +158,8 @@ def _romni_train() -> list[str]:
 def _tiny_overrides(root: Path) -> list[str]:
     return [f"paths.data_root={root}", f"data.equirect_size=[{TINY_EQUI[0]},{TINY_EQUI[1]}]",
             f"data.num_invdepth={TINY_N}", "data.num_workers=0", "data.augment=false", "data.val_fraction=0.25",
-            "data.max_val_frames=null", "model.iters=2", "trainer=cpu", "trainer.max_epochs=1", "callbacks=minimal",
-            "trainer.enable_model_summary=false"]
+            "data.max_val_frames=null", "model.iters=2", "trainer=cpu", "precision=fp32", "trainer.max_epochs=1",
+            "callbacks=minimal", "trainer.enable_model_summary=false"]
 
 
 def test_multirun_with_ddp_stops_at_once(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
