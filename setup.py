@@ -8,6 +8,6 @@ search, so the search is here.
 from setuptools import find_packages, setup
 
 setup(
-    packages=[*find_packages("src"), "romnistereo.conf"],
+    packages=[*find_packages("src"), "hydra_plugins.romnistereo_slurm", "romnistereo.conf"],
     package_dir={"": "src", "romnistereo.conf": "conf"},
 )

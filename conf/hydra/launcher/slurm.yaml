@@ -4,6 +4,11 @@
 defaults:
   - submitit_slurm
 
+# The plugin's launcher with a wait that follows SLURM's job states (src/romnistereo/apps/slurm_launcher.py): a job
+# that requeued itself is still running (one line per requeue); a job cancelled (scancel) or ended without a result
+# is named in one line, and the command exits 1 once the other jobs have finished. No sacct needed.
+_target_: hydra_plugins.romnistereo_slurm.launcher.RomniSlurmLauncher
+
 # trainer.devices must be the node's GPU count: -1 or "auto" cannot size a SLURM allocation (refused, naming the key).
 # Resolved once per submission from the command line: a sweep over trainer.devices needs one submission per value.
 tasks_per_node: ${romni_slurm_tasks:${trainer.devices}}

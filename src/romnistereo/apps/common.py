@@ -163,6 +163,19 @@ def _slurm_tasks_resolver(devices: object) -> int:
     return tasks
 
 
+def register_launchers() -> None:
+    """Register ``hydra/launcher=slurm``'s launcher (:mod:`romnistereo.apps.slurm_launcher`) with Hydra, which
+    otherwise finds plugins only by listing ``hydra_plugins`` folders (that misses an editable install). Nothing
+    without the ``slurm`` extra."""
+    try:
+        from hydra_plugins.romnistereo_slurm.launcher import RomniSlurmLauncher
+    except ImportError:
+        return
+    from hydra.core.plugins import Plugins
+
+    Plugins.instance().register(RomniSlurmLauncher)
+
+
 def register_resolvers() -> None:
     """Register the ``romni_*`` OmegaConf resolvers the configs use (idempotent)."""
     resolvers: dict[str, Callable[..., object]] = {

@@ -33,6 +33,7 @@ from romnistereo.accel import BACKENDS
 from romnistereo.apps.common import (
     RunFolderError,
     config_path,
+    register_launchers,
     register_resolvers,
     resolve_checkpoint,
     resolve_init_source,
@@ -42,7 +43,7 @@ from romnistereo.apps.common import (
 from romnistereo.apps.console import metrics_table
 from romnistereo.apps.inference import report_errors
 from romnistereo.geometry import ConfigError
-from romnistereo.training.callbacks import RequeueOnSignal
+from romnistereo.training.callbacks import JobRequeued, RequeueOnSignal
 from romnistereo.training.checkpoint_io import AtomicCheckpointIO
 from romnistereo.training.lineage import RUN_CONFIG, init_from, newest_checkpoint
 from romnistereo.training.module import RomniStereoModule
@@ -263,16 +264,21 @@ def _objective(cfg: DictConfig, scalars: dict[str, float]) -> float | None:
 
 
 def _run_and_close(cfg: DictConfig) -> tuple[Path, float | None]:
-    failed = True
+    failed, requeued = True, False
     try:
         run_dir, scalars = _run(cfg)
         value = _objective(cfg, scalars)
         failed = False
         return run_dir, value
+    except JobRequeued:
+        # SLURM's SIGTERM of the requeue may already have stopped the wandb service: leave wandb alone, so that the
+        # process ends with this exit and not with a connection error (the requeued job logs on).
+        requeued = True
+        raise
     finally:
         # A wandb run left open is re-used by the next job of a Hydra multirun (Lightning's WandbLogger takes
         # over wandb.run): close it so that every job logs into its own run.
-        if "wandb" in sys.modules and sys.modules["wandb"].run is not None:
+        if not requeued and "wandb" in sys.modules and sys.modules["wandb"].run is not None:
             sys.modules["wandb"].finish(exit_code=1 if failed else 0)
 
 
@@ -344,6 +350,7 @@ def _check_resume_argument(argv: list[str]) -> None:
 def main() -> None:
     """Console entry point (``romni-train``)."""
     register_resolvers()
+    register_launchers()
     task = report_errors("romni-train")(optimize)
     report_errors("romni-train")(_check_resume_argument)(sys.argv[1:])
     hydra.main(version_base="1.3", config_path=config_path(), config_name="train")(task)()

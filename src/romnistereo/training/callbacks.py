@@ -155,9 +155,23 @@ class VisualizationCallback(L.Callback):
             self._pending.clear()
 
 
+class JobRequeued(SystemExit):
+    """Raised once the run saved ``checkpoints/requeue.ckpt`` and SLURM accepted ``scontrol requeue``: the process
+    ends here (exit status 0), before a test or a ``metrics.json``, and the requeued job continues the run.
+
+    A ``SystemExit``: submitit records no result for it, so the submitting side sees the job as still queued (not
+    as failed), and nothing after the requeue talks to a logger whose service SLURM's SIGTERM may have stopped."""
+
+
+class RequeueFailed(SystemExit):
+    """Raised when the job could not be requeued after its save: the run stops with this message (exit status 1)
+    instead of going on to test and write ``metrics.json``, which would make a part-trained run look finished."""
+
+
 class RequeueOnSignal(L.Callback):
     """Preemption under SLURM: on ``signum`` (``sbatch --signal=USR1@<s>``) save ``checkpoints/requeue.ckpt`` at the
-    end of the batch in progress, requeue the job (``scontrol requeue <job id>``, rank zero) and stop.
+    end of the batch in progress, requeue the job (``scontrol requeue <job id>``, rank zero) and end the process
+    (:class:`JobRequeued`; :class:`RequeueFailed` when ``scontrol`` refuses).
 
     Lightning's own SLURM handler saves inside the signal handler, at whatever point of a step the signal lands
     (between the update and the step counters, for instance), so a resume could repeat or skip that step; at a
@@ -188,13 +202,17 @@ class RequeueOnSignal(L.Callback):
             return
         self._received = False
         log.info("received %s: saving checkpoints/requeue.ckpt and requeueing the job", self.signum.name)
-        trainer.save_checkpoint(Path(trainer.default_root_dir) / "checkpoints" / "requeue.ckpt")
+        run_dir = Path(trainer.default_root_dir)
+        trainer.save_checkpoint(run_dir / "checkpoints" / "requeue.ckpt")
         if trainer.is_global_zero:
             array = os.environ.get("SLURM_ARRAY_JOB_ID")
             job = f"{array}_{os.environ['SLURM_ARRAY_TASK_ID']}" if array else os.environ.get("SLURM_JOB_ID", "")
-            if job:
-                result = subprocess.call(["scontrol", "requeue", job])
-                if result != 0:
-                    log.warning("scontrol requeue %s failed (exit status %d); resume with resume=%s", job, result,
-                                trainer.default_root_dir)
-        trainer.should_stop = True
+            result = subprocess.call(["scontrol", "requeue", job]) if job else None
+            if result != 0:
+                reason = f"exit status {result}" if job else "no SLURM_JOB_ID"
+                raise RequeueFailed(f"romni-train: error: scontrol requeue {job or '(no job id)'} failed ({reason}): "
+                                    f"the run stopped at step {trainer.global_step} after saving "
+                                    f"checkpoints/requeue.ckpt, untested; continue it with "
+                                    f"romni-train resume={run_dir}")
+            log.info("job %s requeued at step %d: it continues in %s", job, trainer.global_step, run_dir)
+        raise JobRequeued(0)
