@@ -85,6 +85,8 @@ JobRequeue=1
 MinJobAge=120
 DefMemPerCPU=1000
 KillWait=10
+# A requeued job may start again this many seconds after its requeue (the default is 120).
+AuthInfo=cred_expire=10
 InactiveLimit=0
 # No accounting database: sacct is unavailable; job states come from squeue/scontrol.
 AccountingStorageType=accounting_storage/none

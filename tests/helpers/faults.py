@@ -29,3 +29,12 @@ class SlowSteps(L.Callback):
         import time
 
         time.sleep(self.seconds)
+
+
+class SlowFirstAttempt(SlowSteps):
+    """SlowSteps in a SLURM job's first attempt only (SLURM_RESTART_COUNT unset or 0): a requeued job runs at full
+    speed, so that a test's time limit signals the first attempt mid-training and not the requeued one."""
+
+    def on_train_batch_end(self, *args: object) -> None:
+        if os.environ.get("SLURM_RESTART_COUNT", "0") in ("", "0"):
+            super().on_train_batch_end(*args)
