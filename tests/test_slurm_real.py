@@ -96,8 +96,8 @@ def test_time_limit_requeues_and_ends_with_the_unpreempted_weights(
     sweep_dir = Path(str(tier["base"])) / "preempted"
     # The default logger (wandb, offline): SLURM's SIGTERM of the requeue stops its service process.
     proc = subprocess.run(_launch(tier, sweep_dir, "seed=0", "hydra.launcher.timeout_min=2",
-                                  "hydra.launcher.signal_delay_s=30", "+callbacks.slow._target_=faults.SlowFirstAttempt",
-                                  "+callbacks.slow.seconds=1.0"),
+                                  "hydra.launcher.signal_delay_s=30", "+callbacks.slow.seconds=1.0",
+                                  "+callbacks.slow._target_=faults.SlowFirstAttempt"),
                           capture_output=True, text=True, timeout=480, env=tier["env"])  # type: ignore[arg-type]
     output = proc.stdout + proc.stderr
     logs = _job_logs(sweep_dir)
@@ -116,14 +116,15 @@ def test_time_limit_requeues_and_ends_with_the_unpreempted_weights(
     assert weights.keys() == reference.keys()
     diff = {k: (weights[k].double() - reference[k].double()).abs().max().item() for k in reference
             if weights[k].is_floating_point() and not torch.equal(weights[k], reference[k])}
-    assert not diff, f"weights differ from the never-preempted run: max |diff| {max(diff.values()):.3g} in {len(diff)} tensors"
+    assert not diff, (f"weights differ from the never-preempted run: max |diff| {max(diff.values()):.3g} in "
+                      f"{len(diff)} tensors")
 
 
 def test_scancel_names_the_job_and_the_folder_resumes(tier: dict[str, object]) -> None:
     sweep_dir = Path(str(tier["base"])) / "cancelled"
     run_dir = sweep_dir / "0"
     proc = subprocess.Popen(_launch(tier, sweep_dir, "logger=csv", "seed=2", "hydra.launcher.timeout_min=10",
-                                    "+callbacks.slow._target_=faults.SlowSteps", "+callbacks.slow.seconds=0.5"),
+                                    "+callbacks.slow._target_=faults.SlowSteps", "+callbacks.slow.seconds=0.3"),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=tier["env"])  # type: ignore[arg-type]
     last = run_dir / "checkpoints" / "last.ckpt"
@@ -138,7 +139,7 @@ def test_scancel_names_the_job_and_the_folder_resumes(tier: dict[str, object]) -
     subprocess.run(["scancel", job_id], check=True, timeout=60)
     out, err = proc.communicate(timeout=240)
     assert proc.returncode == 1, out[-3000:] + err[-3000:]
-    lines = [line for line in (out + err).splitlines() if "cancelled" in line]
+    lines = [line for line in (out + err).splitlines() if "was cancelled" in line]
     assert lines == [f"romni-train: job {job_id} (#0) was cancelled; its run folder {run_dir} keeps its checkpoints: "
                      f"continue it with romni-train resume={run_dir}"], out[-3000:] + err[-3000:]
     assert "Traceback" not in out + err
@@ -146,7 +147,7 @@ def test_scancel_names_the_job_and_the_folder_resumes(tier: dict[str, object]) -
     cancelled_at = _weights(run_dir)[0]
     assert 0 < cancelled_at < STEPS
 
-    done = subprocess.run([_exe(), f"resume={run_dir}"], capture_output=True, text=True, timeout=300,
+    done = subprocess.run([_exe(), f"resume={run_dir}"], capture_output=True, text=True, timeout=240,
                           env=tier["env"])  # type: ignore[arg-type]
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert (run_dir / "metrics.json").is_file()

@@ -108,7 +108,7 @@ class SlurmLauncher(_PluginSlurmLauncher):
         pending = set(range(len(jobs)))
         restarts = [0] * len(jobs)
         ended_since: dict[int, float] = {}
-        lost: list[str] = []
+        lost: dict[int, str] = {}
         start = next_poll = time.monotonic()
         while pending:
             for i in sorted(pending):
@@ -132,14 +132,14 @@ class SlurmLauncher(_PluginSlurmLauncher):
                     if now - first < RESULT_GRACE_S or jobs[i].paths.result_pickle.exists():
                         continue
                     pending.discard(i)
-                    lost.append(self._ended_line(jobs[i], nums[i], folders[i], state))
+                    lost[i] = self._ended_line(jobs[i], nums[i], folders[i], state)
                 # Poll SLURM every 2 s at first, then less often (at most every 30 s) as the wait grows long.
                 next_poll = now + min(30.0, 2.0 + (now - start) / 20.0)
             if pending:
                 time.sleep(1.0)
         if lost:
-            for line in lost:
-                print(line, file=sys.stderr, flush=True)
+            for i in sorted(lost):
+                print(lost[i], file=sys.stderr, flush=True)
             raise SystemExit(1)
         return [job.results()[0] for job in jobs]
 
