@@ -46,3 +46,12 @@ class KillOnce(L.Callback):
         if trainer.global_step == self.step and not Path(self.marker).exists():
             Path(self.marker).write_text(str(os.getpid()))
             os.kill(os.getpid(), signal.SIGKILL)
+
+
+class SlowFirstAttempt(SlowSteps):
+    """SlowSteps in a SLURM job's first attempt only (SLURM_RESTART_COUNT unset or 0): a requeued job runs at full
+    speed, so that a test's time limit signals the first attempt mid-training and not the requeued one."""
+
+    def on_train_batch_end(self, *args: object) -> None:
+        if os.environ.get("SLURM_RESTART_COUNT", "0") in ("", "0"):
+            super().on_train_batch_end(*args)

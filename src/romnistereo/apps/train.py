@@ -36,6 +36,7 @@ from romnistereo.accel import BACKENDS
 from romnistereo.apps.common import (
     RunFolderError,
     config_path,
+    register_launchers,
     register_resolvers,
     resolve_checkpoint,
     resolve_init_source,
@@ -45,7 +46,7 @@ from romnistereo.apps.common import (
 from romnistereo.apps.console import metrics_table
 from romnistereo.apps.inference import USER_ERRORS, report_errors
 from romnistereo.geometry import ConfigError
-from romnistereo.training.callbacks import RequeueOnSignal
+from romnistereo.training.callbacks import JobRequeued, RequeueOnSignal
 from romnistereo.training.checkpoint_io import AtomicCheckpointIO
 from romnistereo.training.lineage import RUN_CONFIG, init_from, newest_checkpoint, run_dir_of
 from romnistereo.training.module import RomniStereoModule, check_module_config
@@ -284,7 +285,7 @@ def _remove_hydra_files(run_dir: Path) -> None:
 
 
 def _run_and_close(cfg: DictConfig) -> tuple[Path, float | None]:
-    failed = True
+    failed, requeued = True, False
     run_dir = Path(cfg.paths.run_dir)
     # A run refused for its input leaves no run folder behind (Hydra made one for the job before it started).
     new_folder = not cfg.get("resume") and _hydra_files_only(run_dir)
@@ -297,10 +298,15 @@ def _run_and_close(cfg: DictConfig) -> tuple[Path, float | None]:
         if new_folder and _hydra_files_only(run_dir) and not _is_child_process():
             _remove_hydra_files(run_dir)
         raise
+    except JobRequeued:
+        # SLURM's SIGTERM of the requeue may already have stopped the wandb service: leave wandb alone, so that the
+        # process ends with this exit and not with a connection error (the requeued job logs on).
+        requeued = True
+        raise
     finally:
         # A wandb run left open is re-used by the next job of a Hydra multirun (Lightning's WandbLogger takes
         # over wandb.run): close it so that every job logs into its own run.
-        if "wandb" in sys.modules and sys.modules["wandb"].run is not None:
+        if not requeued and "wandb" in sys.modules and sys.modules["wandb"].run is not None:
             sys.modules["wandb"].finish(exit_code=1 if failed else 0)
 
 
@@ -390,6 +396,7 @@ def _single_resume(argv: list[str]) -> str | None:
 def main() -> None:
     """Console entry point (``romni-train``)."""
     register_resolvers()
+    register_launchers()
     task = report_errors("romni-train")(optimize)
     report_errors("romni-train")(_check_resume_argument)(sys.argv[1:])
     resume = _single_resume(sys.argv[1:])
