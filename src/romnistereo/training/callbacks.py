@@ -168,21 +168,34 @@ class RequeueFailed(SystemExit):
     instead of going on to test and write ``metrics.json``, which would make a part-trained run look finished."""
 
 
+def _last_step(trainer: L.Trainer) -> bool:
+    """Whether the batch that just ended is the training's last (its step or epoch budget)."""
+    if trainer.max_steps not in (None, -1) and trainer.global_step >= trainer.max_steps:
+        return True
+    epochs = trainer.max_epochs if trainer.max_epochs not in (None, -1) else None
+    last_batch = trainer.fit_loop.epoch_loop.batch_progress.is_last_batch
+    return bool(last_batch and epochs is not None and trainer.current_epoch + 1 >= epochs)
+
+
 class RequeueOnSignal(L.Callback):
     """Preemption under SLURM: on ``signum`` (``sbatch --signal=USR1@<s>``) save ``checkpoints/requeue.ckpt`` at the
     end of the batch in progress, requeue the job (``scontrol requeue <job id>``, rank zero) and end the process
     (:class:`JobRequeued`; :class:`RequeueFailed` when ``scontrol`` refuses).
 
     Lightning's own SLURM handler saves inside the signal handler, at whatever point of a step the signal lands
-    (between the update and the step counters, for instance), so a resume could repeat or skip that step; at a
-    batch end the update, the counters and the loader's position agree. Under DDP the ranks decide together at
-    every batch end (one all-reduce of a flag), so that all of them save the same step.
+    (between the update and the step counters, for instance), so a resume could repeat or skip that step. Here the
+    batch in progress ends as any other (its log row written and the loggers flushed), the loop stops there, and
+    the save comes before any epoch-end hook (a checkpoint callback's epoch save would mark the epoch done): the
+    update, the counters, the logs and the loader's position agree. Under DDP the ranks decide together at every
+    batch end (one all-reduce of a flag), so that all of them save the same step. A signal on the batch that ends
+    the training anyway (its last step) lets the run finish.
     """
 
     def __init__(self, signum: signal.Signals = signal.SIGUSR1) -> None:
         super().__init__()
         self.signum = signum
         self._received = False
+        self._requeue = False
         self._previous: Any = None
 
     def _handler(self, signum: int, frame: Any) -> None:
@@ -201,9 +214,29 @@ class RequeueOnSignal(L.Callback):
         if not trainer.strategy.reduce_boolean_decision(self._received, all=False):
             return
         self._received = False
-        log.info("received %s: saving checkpoints/requeue.ckpt and requeueing the job", self.signum.name)
+        if _last_step(trainer):
+            log.info("received %s on the last training step: the run finishes", self.signum.name)
+            return
+        log.info("received %s: the run stops after this step, saves checkpoints/requeue.ckpt and requeues the job",
+                 self.signum.name)
+        self._requeue = True
+        trainer.should_stop = True  # the loop logs this step and flushes the loggers before it stops
+
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not self._requeue:
+            return
+        self._requeue = False
         run_dir = Path(trainer.default_root_dir)
-        trainer.save_checkpoint(run_dir / "checkpoints" / "requeue.ckpt")
+        # The epoch-end hooks run with the epoch counted as processed; this save is mid-epoch, and a resume from it
+        # must go on with the same epoch.
+        progress = trainer.fit_loop.epoch_progress
+        progress.current.processed -= 1
+        progress.total.processed -= 1
+        try:
+            trainer.save_checkpoint(run_dir / "checkpoints" / "requeue.ckpt")
+        finally:
+            progress.current.processed += 1
+            progress.total.processed += 1
         if trainer.is_global_zero:
             array = os.environ.get("SLURM_ARRAY_JOB_ID")
             job = f"{array}_{os.environ['SLURM_ARRAY_TASK_ID']}" if array else os.environ.get("SLURM_JOB_ID", "")
