@@ -1,6 +1,7 @@
 """Runs on a real SLURM through ``hydra/launcher=slurm`` (the ``slurm`` tier: ``bash .ci/slurm_up.sh && python -m
 pytest -m slurm``): a sweep to completion, a job whose time limit SLURM signals mid-training (requeued, ending with
-the weights of the run never preempted), and a cancelled job that resumes with ``resume=``.
+the weights of the run never preempted), a cancelled job that resumes with ``resume=``, and a job whose requeue is
+refused (it stops untested, without ``metrics.json``).
 
 Timing: SLURM sends ``--signal=USR1@<s>`` up to 30 s (its time-limit check period) before ``s`` seconds ahead of
 the limit, so a 2-minute job with ``signal_delay_s=30`` is signalled 60-90 s after its start. Its first attempt
@@ -152,3 +153,31 @@ def test_scancel_names_the_job_and_the_folder_resumes(tier: dict[str, object]) -
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert (run_dir / "metrics.json").is_file()
     assert _weights(run_dir)[0] == STEPS
+
+
+def test_a_job_that_cannot_requeue_stops_untested(tier: dict[str, object], tmp_path: Path) -> None:
+    sweep_dir = Path(str(tier["base"])) / "unrequeued"
+    stub = tmp_path / "bin"  # the job inherits the submitting environment: its scontrol refuses every command
+    stub.mkdir()
+    (stub / "scontrol").write_text("#!/bin/sh\necho 'scontrol: error: Requeue of job is disabled' >&2\nexit 1\n")
+    (stub / "scontrol").chmod(0o755)
+    env = {**tier["env"], "PATH": f"{stub}{os.pathsep}{os.environ['PATH']}"}  # type: ignore[dict-item]
+    proc = subprocess.run(_launch(tier, sweep_dir, "logger=csv", "seed=3", "hydra.launcher.timeout_min=2",
+                                  "hydra.launcher.signal_delay_s=30", "+callbacks.slow.seconds=1.0",
+                                  "+callbacks.slow._target_=faults.SlowSteps"),
+                          capture_output=True, text=True, timeout=300, env=env)
+    output = proc.stdout + proc.stderr
+    assert proc.returncode == 1, output[-3000:] + _job_logs(sweep_dir)[-3000:]
+    assert "Traceback" not in output
+    run_dir = sweep_dir / "0"
+    step = _weights(run_dir)[0] if (run_dir / "checkpoints" / "last.ckpt").exists() else 0
+    saved = torch.load(run_dir / "checkpoints" / "requeue.ckpt", map_location="cpu",
+                       weights_only=False)["global_step"]
+    (job_id,) = [p.name for p in (sweep_dir / ".submitit").iterdir() if p.is_dir()]
+    (line,) = [line for line in output.splitlines() if line.startswith("romni-train: job ")]
+    assert line.startswith(f"romni-train: job {job_id} (#0) ended FAILED without a result: romni-train: error: "
+                           f"scontrol requeue {job_id} failed (exit status 1): ")
+    assert (f"the run stopped at step {saved} after saving checkpoints/requeue.ckpt, "
+            f"untested; continue it with romni-train resume={run_dir}") in line
+    assert step <= saved < STEPS
+    assert not (run_dir / "metrics.json").exists()
