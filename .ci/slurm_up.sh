@@ -5,6 +5,7 @@
 # daemons and waits until the node is idle. Run as root; safe to run again (running daemons are kept).
 # `bash .ci/slurm_up.sh stop` stops the three daemons.
 set -euo pipefail
+export PATH="$PATH:/usr/sbin:/sbin"  # the daemons live in /usr/sbin, not on every CI PATH
 
 CONF_DIR=/etc/slurm
 STATE_DIR=/var/spool/slurm-ci
