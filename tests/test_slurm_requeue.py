@@ -21,10 +21,22 @@ def _stub(tmp_path: Path, name: str, script: str) -> None:
 
 
 def _signalled_trainer(tmp_path: Path) -> SimpleNamespace:
-    saved: list[Path] = []
+    """A trainer at step 7 of 16, mid-epoch; ``saved`` lists (path, epochs counted processed) of each save."""
+    epoch = SimpleNamespace(current=SimpleNamespace(processed=1), total=SimpleNamespace(processed=1))
+    saved: list[tuple[Path, int]] = []
     return SimpleNamespace(strategy=SimpleNamespace(reduce_boolean_decision=lambda flag, all: flag),
                            default_root_dir=str(tmp_path / "run"), is_global_zero=True, global_step=7,
-                           save_checkpoint=saved.append, saved=saved)
+                           max_steps=16, max_epochs=2, current_epoch=0, should_stop=False,
+                           fit_loop=SimpleNamespace(epoch_progress=epoch, epoch_loop=SimpleNamespace(
+                               batch_progress=SimpleNamespace(is_last_batch=False))),
+                           save_checkpoint=lambda path: saved.append((path, epoch.current.processed)), saved=saved)
+
+
+def _signal_and_stop(callback: RequeueOnSignal, trainer: SimpleNamespace) -> None:
+    callback._handler(signal.SIGUSR1, None)
+    callback.on_train_batch_end(trainer)
+    # The batch ends as any other (its log row is written after this hook); the loop then stops.
+    assert trainer.should_stop and trainer.saved == []
 
 
 @pytest.fixture
@@ -37,26 +49,41 @@ def slurm_job(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
 def test_a_requeued_job_ends_its_process_without_a_result(tmp_path: Path, slurm_job: None) -> None:
     _stub(tmp_path, "scontrol", f'echo "$@" > {tmp_path / "args"}\n')
     callback, trainer = RequeueOnSignal(signal.SIGUSR1), _signalled_trainer(tmp_path)
-    callback._handler(signal.SIGUSR1, None)
+    _signal_and_stop(callback, trainer)
     # A SystemExit (status 0): submitit writes no result for it, Hydra's job runner does not catch it.
     with pytest.raises(JobRequeued) as exit_:
-        callback.on_train_batch_end(trainer)
+        callback.on_train_epoch_end(trainer, None)
     assert isinstance(exit_.value, SystemExit) and not isinstance(exit_.value, Exception) and exit_.value.code == 0
-    assert trainer.saved == [tmp_path / "run" / "checkpoints" / "requeue.ckpt"]
+    # Saved as the mid-epoch state it is (the epoch-end hooks run with the epoch counted processed), then restored.
+    assert trainer.saved == [(tmp_path / "run" / "checkpoints" / "requeue.ckpt", 0)]
+    assert trainer.fit_loop.epoch_progress.current.processed == trainer.fit_loop.epoch_progress.total.processed == 1
     assert (tmp_path / "args").read_text().split() == ["requeue", "77"]
+    trainer.should_stop = False
     callback.on_train_batch_end(trainer)  # no new signal: training goes on
+    callback.on_train_epoch_end(trainer, None)  # a real epoch end: nothing saved, nothing requeued
+    assert not trainer.should_stop and len(trainer.saved) == 1
+
+
+def test_a_signal_on_the_last_step_lets_the_run_finish(tmp_path: Path, slurm_job: None) -> None:
+    _stub(tmp_path, "scontrol", f'echo "$@" > {tmp_path / "args"}\n')
+    callback, trainer = RequeueOnSignal(signal.SIGUSR1), _signalled_trainer(tmp_path)
+    trainer.global_step = 16
+    callback._handler(signal.SIGUSR1, None)
+    callback.on_train_batch_end(trainer)
+    callback.on_train_epoch_end(trainer, None)
+    assert not trainer.should_stop and trainer.saved == [] and not (tmp_path / "args").exists()
 
 
 def test_a_failed_requeue_stops_the_run_untested(tmp_path: Path, slurm_job: None) -> None:
     _stub(tmp_path, "scontrol", "echo 'scontrol: error: Requeue of job is disabled' >&2\nexit 1\n")
     callback, trainer = RequeueOnSignal(signal.SIGUSR1), _signalled_trainer(tmp_path)
-    callback._handler(signal.SIGUSR1, None)
+    _signal_and_stop(callback, trainer)
     with pytest.raises(RequeueFailed) as exit_:
-        callback.on_train_batch_end(trainer)
+        callback.on_train_epoch_end(trainer, None)
     assert str(exit_.value.code) == (f"romni-train: error: scontrol requeue 77 failed (exit status 1): the run stopped "
                                      f"at step 7 after saving checkpoints/requeue.ckpt, untested; continue it with "
                                      f"romni-train resume={tmp_path / 'run'}")
-    assert trainer.saved == [tmp_path / "run" / "checkpoints" / "requeue.ckpt"]
+    assert trainer.saved == [(tmp_path / "run" / "checkpoints" / "requeue.ckpt", 0)]
 
 
 def _fake_job(tmp_path: Path, job_id: str) -> SimpleNamespace:
