@@ -320,7 +320,8 @@ def _run(cfg: DictConfig) -> tuple[Path, dict[str, float]]:
     _guard_run_dir(run_dir, resume_ckpt is not None, bool(cfg.get("overwrite")))
     resumed_changes: dict[str, tuple[Any, Any]] | None = None
     if resume_ckpt is not None and not _is_child_process():
-        resumed_changes = check_resume_config(run_dir, OmegaConf.to_container(cfg, resolve=True))
+        resumed_changes = check_resume_config(run_dir, OmegaConf.to_container(cfg, resolve=True),
+                                              "resume" if cfg.get("resume") else "requeue")
     if cfg.get("init_from") and resume_ckpt is None:
         # Before the data is loaded: a wrong path fails in a second, not after minutes of rendering.
         resolve_checkpoint(resolve_init_source(cfg.init_from, cfg.paths.runs_dir))

@@ -117,9 +117,9 @@ def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> 
     return {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
 
 
-def check_resume_config(run_dir: Path, current: Mapping[str, Any]) -> dict[str, tuple[Any, Any]]:
+def check_resume_config(run_dir: Path, current: Mapping[str, Any], how: str = "resume") -> dict[str, tuple[Any, Any]]:
     """The differences between ``run_dir``'s ``config.yaml`` and the resumed configuration ``current`` that a resume
-    may make (:data:`RESUME_MAY_CHANGE`).
+    may make (:data:`RESUME_MAY_CHANGE`); ``how`` names the resume in the message (``resume`` or ``requeue``).
 
     Raises:
         RunFolderError: the run has no config.yaml, or ``current`` differs in a key a resume may not change (the
@@ -134,8 +134,9 @@ def check_resume_config(run_dir: Path, current: Mapping[str, Any]) -> dict[str, 
     refused = {k: v for k, v in differences.items() if not _may_change(k)}
     if refused:
         named = "; ".join(f"{k}={b!r} (the run has {a!r})" for k, (a, b) in refused.items())
+        who = f"resume={run_dir}" if how == "resume" else f"the requeued job of {run_dir}"
         raise RunFolderError(
-            f"resume={run_dir} continues the run with its own configuration ({path}); these settings differ from "
+            f"{who} continues the run with its own configuration ({path}); these settings differ from "
             f"it: {named}. Drop them, or start a new run from the run's weights with init_from={run_dir}. A resume "
             f"may change only: {', '.join(RESUME_MAY_CHANGE)}"
         )
