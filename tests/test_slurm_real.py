@@ -107,7 +107,7 @@ def test_time_limit_requeues_and_ends_with_the_unpreempted_weights(
     notes = [line for line in output.splitlines() if "was requeued" in line]
     assert notes and all(line.startswith("romni-train: job ") for line in notes), output[-3000:]
     # SLURM's own signal (nothing here sends one), answered by a save and a requeue in the job.
-    assert "received SIGUSR1: saving checkpoints/requeue.ckpt" in logs
+    assert "received SIGUSR1: the run stops after this step, saves checkpoints/requeue.ckpt" in logs
     assert [p.parent.name for p in sweep_dir.glob("*/metrics.json")] == ["0"]
     run_dir = sweep_dir / "0"
     assert (run_dir / "checkpoints" / "requeue.ckpt").is_file()
