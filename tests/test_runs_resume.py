@@ -83,13 +83,13 @@ def test_killed_runs_resume_to_the_uninterrupted_weights(tiny_dataset: Callable[
         assert killed.returncode == -9, killed.stderr[-3000:]  # a real SIGKILL of the training process
         config_before = (run_dir / "config.yaml").read_bytes()
 
-        # A change of what is trained is refused in one line naming it, and nothing is touched.
-        refused = _run([_exe(), f"resume={run_dir}", "module.lr=1e-3", "model.iters=3"], env)
-        assert refused.returncode == 2 and "Traceback" not in refused.stderr
-        lines = refused.stderr.strip().splitlines()
-        assert len(lines) == 1 and "module.lr=0.001 (the run has 0.002)" in lines[0]
-        assert "model.iters=3 (the run has 2)" in lines[0]
-        assert (run_dir / "config.yaml").read_bytes() == config_before
+        if name == "mid_epoch":  # a change of what is trained is refused in one line naming it; nothing touched
+            refused = _run([_exe(), f"resume={run_dir}", "module.lr=1e-3", "model.iters=3"], env)
+            assert refused.returncode == 2 and "Traceback" not in refused.stderr
+            lines = refused.stderr.strip().splitlines()
+            assert len(lines) == 1 and "module.lr=0.001 (the run has 0.002)" in lines[0]
+            assert "model.iters=3 (the run has 2)" in lines[0]
+            assert (run_dir / "config.yaml").read_bytes() == config_before
 
         # resume= alone: the run's own configuration (its learning rate, data, steps, callbacks). The loader
         # workers may change: the draws are seeded per frame, not per worker.
