@@ -23,8 +23,9 @@ from omegaconf import OmegaConf
 from torch.profiler import ProfilerActivity, profile
 
 from romnistereo.apps.runs import load_run
-from romnistereo.model.romnistereo import RECOMPUTE_LEVELS
 from romnistereo.training.lineage import RUN_CONFIG
+from romnistereo.accel.recompute import RECOMPUTE_LEVELS, recompute_level
+from romnistereo.accel.recompute import recompute as set_recompute
 
 
 def measure(run_dir: Path, checkpoint: str = "last", steps: int = 20, warmup: int = 3, recompute: str | None = None,
@@ -40,7 +41,7 @@ def measure(run_dir: Path, checkpoint: str = "last", steps: int = 20, warmup: in
     module.accelerate()
     module.train()
     if recompute is not None:
-        module.net.recompute = recompute
+        set_recompute(module.net, recompute)
     if compile_net:
         module.net.compile()
     clip = OmegaConf.load(run_dir / RUN_CONFIG).trainer.get("gradient_clip_val")
@@ -67,7 +68,7 @@ def measure(run_dir: Path, checkpoint: str = "last", steps: int = 20, warmup: in
             times.append(time.perf_counter() - start)
     result: dict[str, Any] = {
         "median_s": statistics.median(times), "min_s": min(times), "steps": steps, "threads": torch.get_num_threads(),
-        "recompute": module.net.recompute, "backend": backend, "compiled": compile_net,
+        "recompute": recompute_level(module.net), "backend": backend, "compiled": compile_net,
         "accelerations": list(module.accelerations), "losses": losses}
     if profile_rows:
         result["profile"] = prof.key_averages(group_by_input_shape=True).table(

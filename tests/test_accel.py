@@ -15,6 +15,7 @@ from torch import Tensor, nn
 from test_accel_volumes import grids_with_edge_cases
 
 from romnistereo.accel import BACKENDS, accelerate, applied_accelerations, refused_accelerations, registered
+from romnistereo.accel.recompute import recompute as set_recompute
 from romnistereo.model import (
     AdaptiveContext,
     AllWeighting,
@@ -85,7 +86,7 @@ def _context_run(module: nn.Module, inputs: list[Tensor]) -> list[Tensor]:
 
 
 def _gru_run(module: nn.Module, inputs: list[Tensor]) -> list[Tensor]:
-    return [module(inputs[0], [inputs[1], inputs[2]])]
+    return [module(inputs[0], inputs[1], inputs[2])]
 
 
 def _conv_bn(*args: int, **kwargs: int) -> Callable[[], nn.Module]:
@@ -193,8 +194,8 @@ def test_accelerated_model_equals_the_reference(generator: str, recompute: str) 
     factories = {"opposite_adaptive": None, "all_weighting": lambda channels: AllWeighting(channels),
                  "interleaving": lambda channels: Interleaving(channels)}
     torch.manual_seed(0)
-    reference = RomniStereo(base_channel=4, num_invdepth=32, iters=3, volume_generator=factories[generator],
-                            recompute=recompute)
+    reference = set_recompute(RomniStereo(base_channel=4, num_invdepth=32, iters=3,
+                                          volume_generator=factories[generator]), recompute)
     fast = copy.deepcopy(reference)
     assert "cost_volume.fused" in accelerate(fast, "auto")
     imgs, grids = torch.randn(1, 4, 1, 96, 100, generator=torch.Generator().manual_seed(1)), _grids()

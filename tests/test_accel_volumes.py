@@ -19,6 +19,7 @@ import romnistereo.accel.volumes as volumes_module
 from romnistereo.accel import accelerate
 from romnistereo.accel.corr import FastCorrPyramid
 from romnistereo.accel.native import ops
+from romnistereo.accel.recompute import recompute as set_recompute
 from romnistereo.accel.sweep_table import SweepTable
 from romnistereo.accel.volumes import FUSED_FORMS, FusedCostVolume, _pad_width
 from romnistereo.model import RomniStereo
@@ -82,8 +83,8 @@ def test_training_with_a_frozen_extractor(generator: str, recompute: str) -> Non
     the fused volume pass takes its training form whenever the generator has parameters to learn (also when the
     'all' level recomputes it, and when the other levels checkpoint the extractor)."""
     torch.manual_seed(0)
-    model = RomniStereo(base_channel=3, num_invdepth=16, iters=2, volume_generator=GENERATORS[generator],
-                        recompute=recompute).train()
+    model = set_recompute(RomniStereo(base_channel=3, num_invdepth=16, iters=2,
+                                      volume_generator=GENERATORS[generator]), recompute).train()
     assert "cost_volume.fused" in accelerate(model, "auto")
     model.encoder.requires_grad_(False)
     preds = model(torch.randn(1, 4, 1, 32, 40), grids_with_edge_cases())
@@ -282,8 +283,8 @@ def test_bf16_mode_runs_and_stays_close() -> None:
 
 def test_checkpointed_updates_give_the_same_gradients_and_statistics() -> None:
     torch.manual_seed(0)
-    a = RomniStereo(base_channel=4, num_invdepth=16, iters=2, recompute="none")
-    b = RomniStereo(base_channel=4, num_invdepth=16, iters=2, recompute="all")
+    a = RomniStereo(base_channel=4, num_invdepth=16, iters=2)
+    b = set_recompute(RomniStereo(base_channel=4, num_invdepth=16, iters=2), "all")
     b.load_state_dict(a.state_dict())
     imgs, grids = torch.randn(1, 4, 1, 32, 40), grids_with_edge_cases()
     la = sum(p.square().mean() for p in a(imgs, grids))

@@ -16,6 +16,7 @@ import torch
 from torch import nn
 from torch.profiler import record_function
 
+from romnistereo.accel.recompute import recompute_level
 from romnistereo.apps.bench import main
 from romnistereo.benchmarking.cases import UnknownCaseError, check_case, parse_case, write_weights
 from romnistereo.benchmarking.instrument import (
@@ -75,7 +76,7 @@ def test_case_names_select_kind_channels_precision_and_memory_mode() -> None:
 def test_memory_modes_set_the_recompute_level(tmp_path: Path) -> None:
     weights = tmp_path / "w.pth"
     write_weights(str(weights), 4, 16, None, 0)
-    levels = {m: load_ours(str(weights), "fp32", m).recompute for m in ("default", "light", "cheap", "keepall",
+    levels = {m: recompute_level(load_ours(str(weights), "fp32", m)) for m in ("default", "light", "cheap", "keepall",
                                                                         "lowmem")}
     assert levels == {"default": "light", "light": "light", "cheap": "cheap", "keepall": "none", "lowmem": "all"}
     with pytest.raises(ValueError, match="memory mode"):

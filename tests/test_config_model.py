@@ -13,10 +13,11 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
-from hydra.errors import InstantiationException, MissingConfigException
+from hydra.errors import MissingConfigException
 from omegaconf import DictConfig, OmegaConf
 
 from romnistereo.training.network import build_network
+from romnistereo.accel.recompute import recompute_level
 from romnistereo.model import AdaptiveContext, AllWeighting, Interleaving, OppositeAdaptive, RomniStereo, ZeroContext
 
 CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
@@ -101,9 +102,9 @@ def test_model_level_flags_reach_the_parts(hydra_conf: None) -> None:
     assert model.context.zero_beyond_last_plane is False
     assert model.update_block.gru.convz.seam_padding == "circular"
     # Training memory: one config key, 'light' by default.
-    assert build([])[1].recompute == "light"
-    assert build(["model.recompute=all"])[1].recompute == "all"
-    with pytest.raises(InstantiationException, match=r"model\.recompute\).*none, light, cheap, all.*'most'"):
+    assert recompute_level(build([])[1]) == "light"
+    assert recompute_level(build(["model.recompute=all"])[1]) == "all"
+    with pytest.raises(ValueError, match=r"model\.recompute must be one of none, light, cheap, all.*'most'"):
         build(["model.recompute=most"])
 
 
@@ -114,8 +115,8 @@ def test_deprecated_memory_flags_keep_their_meaning(hydra_conf: None) -> None:
                          (["true", "true"], "all")):
         with pytest.warns(DeprecationWarning, match=f"model.recompute={level}"):
             _, model = build([f"+model.checkpoint_updates={flags[0]}", f"+model.recompute_cheap={flags[1]}"])
-        assert model.recompute == level
-    with pytest.raises(InstantiationException, match=r"model\.recompute_cheap.*'maybe'"):
+        assert recompute_level(model) == level
+    with pytest.raises(ValueError, match=r"model\.recompute_cheap must be true or false, got 'maybe'"):
         build(["+model.recompute_cheap=maybe"])
 
 

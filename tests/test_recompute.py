@@ -10,8 +10,8 @@ import torch
 import torch.nn.functional as F
 
 from romnistereo.accel import accelerate
-from romnistereo.model import RomniStereo
-from romnistereo.model.recompute import CheapRecompute, _Recipe, cheap
+from romnistereo.model import MotionEncoder, RomniStereo
+from romnistereo.accel.recompute import CheapRecompute, _Recipe, recompute, recompute_level
 from test_accel_volumes import grids_with_edge_cases
 
 
@@ -95,7 +95,6 @@ def test_scope_is_plain_outside_grad_mode() -> None:
     with torch.no_grad(), CheapRecompute() as rc:
         out = rc.cheap(torch.exp, torch.zeros(3))
     assert torch.equal(out, torch.ones(3))
-    assert cheap(None, torch.exp, torch.zeros(2)).tolist() == [1.0, 1.0]
 
 
 @pytest.mark.parametrize(("size", "precision", "level"), [("small", "fp32", "cheap"), ("fast-path", "fp32", "cheap"),
@@ -107,8 +106,8 @@ def test_model_recompute_gives_the_same_training_step(size: str, precision: str,
     did."""
     torch.manual_seed(0)
     kwargs = dict(base_channel=4, num_invdepth=16, iters=2, precision=precision)
-    a = RomniStereo(**kwargs, recompute="none")
-    b = RomniStereo(**kwargs, recompute=level)
+    a = RomniStereo(**kwargs)
+    b = recompute(RomniStereo(**kwargs), level)
     b.load_state_dict(a.state_dict())
     if size == "small":
         imgs, grids = torch.randn(1, 4, 1, 32, 40), grids_with_edge_cases()
@@ -135,7 +134,7 @@ def test_model_recompute_keeps_no_extractor_activation() -> None:
     imgs, grids = torch.randn(1, 4, 1, 32, 40), grids_with_edge_cases()
     kept = {}
     for level in ("none", "light"):
-        model = RomniStereo(base_channel=4, num_invdepth=16, iters=1, recompute=level)
+        model = recompute(RomniStereo(base_channel=4, num_invdepth=16, iters=1), level)
         accelerate(model, "auto")  # as runs do (the reference sweep keeps the extractor's output, its own input)
         shapes = []
 
@@ -149,11 +148,12 @@ def test_model_recompute_keeps_no_extractor_activation() -> None:
     assert kept["none"] >= 16 and kept["light"] == 0
 
 
+@pytest.mark.parametrize("backend", ["reference", "auto"])
 @pytest.mark.parametrize("level", ["none", "light", "cheap"])
-def test_recompute_levels_recompute_their_parts(level: str, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_recompute_levels_recompute_their_parts(level: str, backend: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """What a training step's backward pass recomputes in the update block, per level: 'light' the GRU input's
     concatenation and the motion encoder's first layers; 'cheap' also the residual and mask heads' hidden layers;
-    'none' nothing. Each once per iteration."""
+    'none' nothing. Each once per iteration, with the accelerations (the fused GRU, the fast convs) applied or not."""
     recomputed: list[str] = []
     value = _Recipe.value
 
@@ -164,11 +164,41 @@ def test_recompute_levels_recompute_their_parts(level: str, monkeypatch: pytest.
 
     monkeypatch.setattr(_Recipe, "value", recording)
     torch.manual_seed(0)
-    model = RomniStereo(base_channel=4, num_invdepth=16, iters=2, recompute=level)
+    model = recompute(RomniStereo(base_channel=4, num_invdepth=16, iters=2), level)
+    assert ("update.fused_gru_gates" in accelerate(model, backend)) == (backend == "auto")
     sum(p.mean() for p in model(torch.randn(1, 4, 1, 32, 40), grids_with_edge_cases())).backward()
-    light = ["_cat_channels", "MotionEncoder._corr_layer", "MotionEncoder._index_layer"]
-    expected = {"none": [], "light": light, "cheap": [*light, "DepthHead._hidden", "MaskHead._hidden"]}[level]
+    light = ["_cat_channels", "_motion_encoder.<locals>.corr_layer", "_motion_encoder.<locals>.index_layer"]
+    heads = ["_depth_head.<locals>.hidden", "_mask_head.<locals>.hidden"]
+    expected = {"none": [], "light": light, "cheap": [*light, *heads]}[level]
     assert sorted(recomputed) == sorted(expected * 2)
+
+
+def test_a_level_replaces_the_one_before_and_leaves_the_weights_alone() -> None:
+    """``recompute`` undoes the level set before; no level adds or renames a parameter or buffer."""
+    model = RomniStereo(base_channel=4, num_invdepth=16, iters=1)
+    keys = list(model.state_dict())
+    for level in ("cheap", "all", "light"):
+        assert recompute_level(recompute(model, level)) == level
+        assert list(model.state_dict()) == keys
+    recompute(model, "none")
+    assert recompute_level(model) == "none"
+    assert not any("forward" in m.__dict__ for m in model.modules())
+    with pytest.raises(ValueError, match=r"model\.recompute must be one of none, light, cheap, all, got 'most'"):
+        recompute(model, "most")
+
+
+def test_a_subclassed_component_keeps_its_activations() -> None:
+    """The motion encoder's recomputing forward restates the reference's: a subclass (a researcher's variant) is
+    left to its own forward, and the rest of the level still applies."""
+
+    class Variant(MotionEncoder):
+        pass
+
+    model = RomniStereo(base_channel=4, num_invdepth=16, iters=1)
+    model.update_block.encoder.__class__ = Variant
+    recompute(model, "light")
+    assert "forward" not in model.update_block.encoder.__dict__
+    assert recompute_level(model) == "light" and "forward" in model.update_block.gru.__dict__
 
 
 def test_recomputation_runs_under_the_forward_autocast_state() -> None:

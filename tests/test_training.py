@@ -12,6 +12,7 @@ import torch
 import yaml
 from hydra import compose, initialize_config_dir
 
+from romnistereo.accel.recompute import recompute_level
 from romnistereo.apps import train as train_app
 from romnistereo.apps.common import RunFolderError
 from romnistereo.data.datamodule import OmniMVSDataModule
@@ -45,6 +46,23 @@ def test_a_few_steps_lower_the_loss(tiny_dataset: Callable[..., Path]) -> None:
         opt.step()
         losses.append(float(loss))
     assert losses[-1] < 0.7 * losses[0], losses
+
+
+def test_a_checkpoint_of_an_older_run_loads_at_the_memory_level_it_meant(tmp_path: Path) -> None:
+    """A checkpoint whose network config holds the deprecated booleans (``checkpoint_updates``,
+    ``recompute_cheap``) instead of ``model.recompute`` loads, with the level they meant and a warning naming the new
+    key, and with its weights."""
+    net = {"_target_": "romnistereo.model.RomniStereo", "base_channel": 2, "num_invdepth": 8, "iters": 1}
+    module = RomniStereoModule(net=net)
+    hparams = {**module.hparams, "net": {**net, "checkpoint_updates": True, "recompute_cheap": False}}
+    path = tmp_path / "old.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": hparams,
+                "pytorch-lightning_version": L.__version__}, path)
+    with pytest.warns(DeprecationWarning, match=r"use model\.recompute=all"):
+        loaded = RomniStereoModule.load_from_checkpoint(path, weights_only=False)
+    assert recompute_level(loaded.net) == "all"
+    for (name, a), b in zip(module.state_dict().items(), loaded.state_dict().values()):
+        assert torch.equal(a, b), name
 
 
 @pytest.mark.parametrize("mode", ["model.recompute=none", "model.recompute=cheap", "model.recompute=all"])

@@ -1,4 +1,4 @@
-# The RomniStereo network (romnistereo.model.RomniStereo); romnistereo.training.network.build_network(cfg.model) builds it and reads model.backend.
+# The RomniStereo network (romnistereo.model.RomniStereo); romnistereo.training.network.build_network(cfg.model) builds it and reads model.backend and model.recompute (applied from outside the network).
 # Paper ablation rows (Table III), as command-line overrides of this default (= row 5, the full model):
 #   1 opposite interleaving:  model/volume_generator=interleaving
 #   2 all-weighting:          model/volume_generator=all_weighting

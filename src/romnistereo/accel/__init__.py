@@ -7,6 +7,9 @@
 supports the device and dtype, on every module it was written for (exact types, no hooks it would bypass; the
 others are logged and listed by ``refused_accelerations``). The network's code in :mod:`romnistereo.model` never
 imports this package.
+
+The training-memory levels of ``model.recompute`` are applied the same way, from outside the network:
+:func:`romnistereo.accel.recompute.recompute` (``recompute(model, "light")``).
 """
 
 from romnistereo.accel.registry import (

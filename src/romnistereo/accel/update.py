@@ -5,11 +5,9 @@ three gates as one conv. Drop-ins for :class:`romnistereo.model.update.PanoConv2
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from romnistereo.accel import fastconv
-from romnistereo.model.recompute import CheapRecompute, cheap
 from romnistereo.model.update import ConvGRU, PanoConv2d
 
 #: Largest hidden state (2C) for which the GRU runs its three gates as one conv: from 2C = 128 on the zero block
@@ -20,11 +18,8 @@ FUSED_GATES_MAX_HIDDEN = 64
 def pano_conv(conv: PanoConv2d, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
     """``conv``'s padding and seam with a given weight / bias (several convs' weights stacked, so that convs sharing
     an input run as one), through :func:`fastconv.conv2d`."""
-    ph, pw = conv.padding
-    if conv.seam_padding == "circular" and pw > 0:
-        x = F.pad(x, (pw, pw, 0, 0), mode="circular")
-        pw = 0
-    return fastconv.conv2d(x, weight, bias, (ph, pw))
+    x, padding = conv.pad_seam(x)
+    return fastconv.conv2d(x, weight, bias, padding)
 
 
 class FastPanoConv2d(PanoConv2d):
@@ -34,19 +29,14 @@ class FastPanoConv2d(PanoConv2d):
         return pano_conv(self, x, self.weight, self.bias)
 
 
-def _cat_channels(*parts: Tensor) -> Tensor:
-    return torch.cat(parts, dim=1)
-
-
 class FastConvGRU(ConvGRU):
     """:class:`ConvGRU` with the gates as one conv. convq([r h, x]) = convq_h(r h) + convq_x(x), and convq_x reads
     the same input as convz and convr, so all three run as one conv over [h, x] (with a zero block for convq's h
     part), plus a small 2C -> 2C conv of r h; above :data:`FUSED_GATES_MAX_HIDDEN`, convz and convr as one conv."""
 
-    def forward(self, h: Tensor, x: Tensor | list[Tensor], rc: CheapRecompute | None = None) -> Tensor:
-        parts = list(x) if isinstance(x, (list, tuple)) else [x]
+    def forward(self, h: Tensor, *x_list: Tensor) -> Tensor:
         hidden = h.shape[1]
-        hx = cheap(rc, _cat_channels, h, *parts)
+        hx = torch.cat([h, *x_list], dim=1)
         wq = self.convq.weight
         if hidden <= FUSED_GATES_MAX_HIDDEN:
             wq_x = torch.cat([torch.zeros_like(wq[:, :hidden]), wq[:, hidden:]], dim=1)
@@ -60,6 +50,6 @@ class FastConvGRU(ConvGRU):
             zr = torch.sigmoid(pano_conv(self.convz, hx, torch.cat([self.convz.weight, self.convr.weight]),
                                          torch.cat([self.convz.bias, self.convr.bias])))
             z, r = torch.split(zr, hidden, dim=1)
-            q = torch.tanh(self.convq(torch.cat([r * h, *parts], dim=1)))
+            q = torch.tanh(self.convq(torch.cat([r * h, *x_list], dim=1)))
         return torch.lerp(h, q.to(h.dtype), z.to(h.dtype))  # (1 - z) h + z q in one pass
 

@@ -83,11 +83,12 @@ def load_ours(path: str, precision: str, memory: str = "default") -> Any:
     """Our network from an official-format checkpoint, at a case's precision and training memory mode (plain: no
     acceleration applied)."""
     from romnistereo.model import build_model_from_checkpoint
+    from romnistereo.accel.recompute import DEFAULT_LEVEL, recompute
 
     if memory not in MEMORY_MODES:
         raise ValueError(f"memory mode must be one of {tuple(MEMORY_MODES)}, got {memory!r}")
     level = MEMORY_MODES[memory]
-    return build_model_from_checkpoint(path, precision=precision, **({} if level is None else {"recompute": level}))
+    return recompute(build_model_from_checkpoint(path, precision=precision), level or DEFAULT_LEVEL)
 
 
 def _rss_mb() -> float:

@@ -20,7 +20,7 @@ from romnistereo.model.official import (
 )
 from romnistereo.model.romnistereo import RomniStereo
 from romnistereo.model.sweep import spherical_sweep
-from romnistereo.model.update import ConvGRU, DepthHead, MaskHead, MotionEncoder, PanoConv2d, UpdateBlock
+from romnistereo.model.update import ConvGRU, DepthHead, MotionEncoder, PanoConv2d, UpdateBlock
 from romnistereo.model.upsample import convex_upsample
 
 __all__ = [
@@ -34,7 +34,6 @@ __all__ = [
     "CostVolume",
     "DepthHead",
     "Interleaving",
-    "MaskHead",
     "MotionEncoder",
     "OppositeAdaptive",
     "PanoConv2d",

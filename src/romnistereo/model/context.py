@@ -92,8 +92,6 @@ class AdaptiveContext(ContextModule):
         self.state_conv = ConvBNReLU(channels, hidden_channels, 1, padding=0, relu=False)
 
     def initial(self, context_volume: Tensor) -> tuple[Tensor, Tensor]:
-        # Contiguous (NCHW): a channels-last volume's plane would hand its layout to the hidden state, and from there
-        # to every update-block conv.
         context = context_volume[..., 0].contiguous()
         return torch.tanh(self.state_conv(context)), torch.relu(context)
 

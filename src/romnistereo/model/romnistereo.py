@@ -14,12 +14,10 @@ components for faster drop-ins from outside (``romnistereo.accel.accelerate``).
 from __future__ import annotations
 
 import contextlib
-import warnings
 from collections.abc import Callable
 from typing import Literal
 
 import torch
-import torch.utils.checkpoint
 from torch import Tensor, nn
 from torch.profiler import record_function
 
@@ -35,9 +33,6 @@ VolumeGeneratorSpec = VolumeGenerator | Callable[..., VolumeGenerator] | None
 ContextSpec = Literal["adaptive", "zero"] | ContextModule | Callable[..., ContextModule]
 Precision = Literal["fp32", "bf16"]
 PRECISIONS = ("fp32", "bf16")
-Recompute = Literal["none", "light", "cheap", "all"]
-#: Training-memory levels of ``RomniStereo(recompute=...)``, keeping the most first.
-RECOMPUTE_LEVELS = ("none", "light", "cheap", "all")
 
 #: Every BatchNorm kind (the lazy ones subclass these).
 BATCH_NORMS = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d, nn.SyncBatchNorm)
@@ -52,21 +47,6 @@ def _autocast(enabled: bool, device: torch.device) -> contextlib.AbstractContext
     if enabled and device.type == "cuda":
         return torch.autocast(device_type="cuda", dtype=torch.float16)
     return contextlib.nullcontext()
-
-
-def _recompute_level(recompute: str, checkpoint_updates: bool | None, recompute_cheap: bool | None) -> str:
-    """The ``recompute`` level, from the deprecated booleans where one is given (older configs)."""
-    for name, flag in (("checkpoint_updates", checkpoint_updates), ("recompute_cheap", recompute_cheap)):
-        if flag is not None and not isinstance(flag, bool):
-            raise TypeError(f"{name} must be true or false (config key model.{name}), got {flag!r}")
-    if checkpoint_updates is not None or recompute_cheap is not None:
-        recompute = "all" if checkpoint_updates else "cheap" if recompute_cheap else "none"
-        warnings.warn(f"model.checkpoint_updates and model.recompute_cheap are deprecated: use model.recompute="
-                      f"{recompute} instead (one of {', '.join(RECOMPUTE_LEVELS)})", DeprecationWarning, stacklevel=3)
-    if recompute not in RECOMPUTE_LEVELS:
-        raise ValueError(f"recompute (config key model.recompute) must be one of {', '.join(RECOMPUTE_LEVELS)}, "
-                         f"got {recompute!r}")
-    return recompute
 
 
 class RomniStereo(nn.Module):
@@ -101,17 +81,6 @@ class RomniStereo(nn.Module):
             depth accumulator) and the upsampling stay float32. Fast only where the hardware has bf16 units
             (CUDA, or a CPU with AVX512-BF16/AMX); elsewhere oneDNN emulates it slowly.
             Takes precedence over ``mixed_precision``.
-        recompute: what a training step recomputes in its backward pass instead of keeping (the memory / time
-            trade-off; the gradients and BatchNorm statistics are the same at every level):
-            'none' keeps every activation; 'light' (default) recomputes the whole extractor
-            (``torch.utils.checkpoint``; its BatchNorm statistics are still updated once a step), the update
-            block's input concatenation and its motion encoder's first layers (36 -> 64 1x1, 1 -> 64 7x7;
-            :mod:`romnistereo.model.recompute`); 'cheap' also the hidden layers of the residual and mask heads
-            (2C -> 128 3x3); 'all' each recurrent iteration's update block, the cost volume and the extractor.
-            Peak memory and step time of each level: BENCHMARKS.md ("training memory").
-        checkpoint_updates, recompute_cheap: deprecated booleans of older configs: when given,
-            they set ``recompute`` to 'all' (``checkpoint_updates``), else 'cheap' or 'none'
-            (``recompute_cheap``), as they meant.
     """
 
     def __init__(
@@ -131,9 +100,6 @@ class RomniStereo(nn.Module):
         zero_beyond_last_plane: bool = True,
         seam_padding: SeamPadding = "zeros",
         precision: Precision = "fp32",
-        recompute: Recompute = "light",
-        checkpoint_updates: bool | None = None,
-        recompute_cheap: bool | None = None,
     ) -> None:
         super().__init__()
         if seam_padding not in ("zeros", "circular"):
@@ -141,7 +107,6 @@ class RomniStereo(nn.Module):
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         self.precision = precision
-        self.recompute = _recompute_level(recompute, checkpoint_updates, recompute_cheap)
         self.base_channel = base_channel
         self.use_rgb = use_rgb
         self.encoder_downsample_twice = encoder_downsample_twice
@@ -218,26 +183,16 @@ class RomniStereo(nn.Module):
         b = imgs.shape[0]
         factor = 2**self.num_downsample
         amp = self._autocast_factory(imgs.device)
-        # What the backward pass recomputes instead of keeping: 'all' checkpoints every stage; every level but 'none'
-        # recomputes the extractor (its activations: 16 maps of 4 cameras at half resolution).
-        level = self.recompute if torch.is_grad_enabled() and self.training else "none"
 
         with record_function("romni.encoder"):
-            if level != "none":
-                feats = torch.utils.checkpoint.checkpoint(self._encode_recomputable(amp), imgs.flatten(0, 1),
-                                                          use_reentrant=False)
-            else:
-                with amp():
-                    feats = self.encoder(imgs.flatten(0, 1))
+            with amp():
+                feats = self.encoder(imgs.flatten(0, 1))
             feats = feats.float()
             feats = feats.view(b, NUM_CAMERAS, *feats.shape[1:])
 
         with record_function("romni.cost_volume"):
-            if level == "all" and self._cost_volume_needs_grad(feats):
-                reference, corr = torch.utils.checkpoint.checkpoint(self._cost_volume, amp, feats, grids,
-                                                                    use_reentrant=False)
-            else:
-                reference, corr = self._cost_volume(amp, feats, grids)
+            with amp():
+                reference, corr = self.cost_volume(feats, grids, self.volume_gen)
             del feats
             corr_fn = self.cost_volume.pyramid(corr)
             del corr
@@ -257,12 +212,8 @@ class RomniStereo(nn.Module):
                 with record_function("romni.context"):
                     inp = self.context.lookup(reference, index)
             skip_mask = test_mode and itr < iters - 1
-            with record_function("romni.update"):
-                if level == "all":
-                    net, delta, up_mask = torch.utils.checkpoint.checkpoint(
-                        self._update, amp, net, inp, corr, index, skip_mask, "none", use_reentrant=False)
-                else:
-                    net, delta, up_mask = self._update(amp, net, inp, corr, index, skip_mask, level)
+            with record_function("romni.update"), amp():
+                net, delta, up_mask = self.update_block(net, inp, corr, index, no_upsample=skip_mask)
             net = net.float()
             index = index + delta.float()
             if up_mask is not None:
@@ -274,44 +225,9 @@ class RomniStereo(nn.Module):
             return predictions[-1].clamp(0, self.num_invdepth - 1)
         return predictions
 
-    def _cost_volume(self, amp: Callable[[], contextlib.AbstractContextManager], feats: Tensor,
-                     grids: Tensor) -> tuple[Tensor, Tensor]:
-        with amp():
-            return self.cost_volume(feats, grids, self.volume_gen)
-
-    def _cost_volume_needs_grad(self, feats: Tensor) -> bool:
-        """Whether the cost volume must be differentiable: features or generator parameters that need a gradient (a
-        frozen extractor still trains the generator)."""
-        return feats.requires_grad or any(p.requires_grad for p in self.volume_gen.parameters())
-
-    def _update(self, amp: Callable[[], contextlib.AbstractContextManager], net: Tensor, inp: Tensor, corr: Tensor,
-                index: Tensor, no_upsample: bool, recompute: str) -> tuple[Tensor, Tensor, Tensor | None]:
-        with amp():
-            return self.update_block(net, inp, corr, index, no_upsample=no_upsample, recompute=recompute)
-
     # -- precision -------------------------------------------------------------------------------------------
 
     def _autocast_factory(self, device: torch.device) -> Callable[[], contextlib.AbstractContextManager]:
         if self.precision == "bf16":
             return lambda: torch.autocast(device_type=device.type, dtype=torch.bfloat16)
         return lambda: _autocast(self.mixed_precision, device)
-
-    def _encode_recomputable(self, amp: Callable[[], contextlib.AbstractContextManager]) -> Callable[[Tensor], Tensor]:
-        """The extractor as a function for ``checkpoint``: its recomputation in the backward pass restores the
-        BatchNorm running statistics afterwards, so that a step updates them once, as without checkpointing."""
-        calls = [0]
-
-        def encode(images: Tensor) -> Tensor:
-            calls[0] += 1
-            # (statistic, its value before the recomputation) for every BatchNorm buffer; none on the first call.
-            saved = [(t, t.clone()) for m in self.encoder.modules() if calls[0] > 1
-                     and isinstance(m, BATCH_NORMS)
-                     for t in (m.running_mean, m.running_var, m.num_batches_tracked) if t is not None]
-            try:
-                with amp():
-                    return self.encoder(images)
-            finally:
-                for t, before in saved:
-                    t.copy_(before)
-
-        return encode

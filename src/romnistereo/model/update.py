@@ -14,8 +14,6 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.profiler import record_function
 
-from romnistereo.model.recompute import CheapRecompute, cheap
-
 SeamPadding = Literal["zeros", "circular"]
 
 
@@ -35,13 +33,18 @@ class PanoConv2d(nn.Conv2d):
         super().__init__(in_channels, out_channels, kernel_size, padding=padding)
         self.seam_padding = seam_padding
 
-    def forward(self, x: Tensor) -> Tensor:
-        """x: [B, Cin, h, w] -> [B, Cout, h, w]."""
+    def pad_seam(self, x: Tensor) -> tuple[Tensor, tuple[int, int]]:
+        """x [B, Cin, h, w] with its seam padded circularly where chosen, and the (height, width) zero padding the
+        conv still applies."""
         ph, pw = self.padding
         if self.seam_padding == "circular" and pw > 0:
-            x = F.pad(x, (pw, pw, 0, 0), mode="circular")
-            pw = 0
-        return F.conv2d(x, self.weight, self.bias, padding=(ph, pw))
+            return F.pad(x, (pw, pw, 0, 0), mode="circular"), (ph, 0)
+        return x, (ph, pw)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """x: [B, Cin, h, w] -> [B, Cout, h, w]."""
+        x, padding = self.pad_seam(x)
+        return F.conv2d(x, self.weight, self.bias, padding=padding)
 
 
 class DepthHead(nn.Module):
@@ -51,17 +54,15 @@ class DepthHead(nn.Module):
         super().__init__()
         self.conv1 = PanoConv2d(input_dim, hidden_dim, 3, 1, seam_padding)
         self.conv2 = PanoConv2d(hidden_dim, output_dim, 3, 1, seam_padding)
+        self.relu = nn.ReLU(inplace=True)
 
-    def forward(self, x: Tensor, rc: CheapRecompute | None = None) -> Tensor:
-        # The 128-channel hidden layer is recomputed from the 2C-channel input in training (see ``rc``).
-        return self.conv2(cheap(rc, self._hidden, x))
-
-    def _hidden(self, x: Tensor) -> Tensor:
-        return torch.relu_(self.conv1(x))
+    def forward(self, x: Tensor) -> Tensor:
+        return self.conv2(self.relu(self.conv1(x)))
 
 
 class ConvGRU(nn.Module):
-    """Convolutional GRU: h [B, hidden, h, w], x [B, input, h, w] -> new h [B, hidden, h, w].
+    """Convolutional GRU: h [B, hidden, h, w] and inputs x_list (their channel concatenation x [B, input, h, w]) ->
+    new h [B, hidden, h, w].
 
     z = sigmoid(convz([h, x])), r = sigmoid(convr([h, x])), q = tanh(convq([r h, x])), h' = (1 - z) h + z q.
     """
@@ -73,25 +74,19 @@ class ConvGRU(nn.Module):
         self.convr = PanoConv2d(hidden_dim + input_dim, hidden_dim, kernel_size, pad, seam_padding)
         self.convq = PanoConv2d(hidden_dim + input_dim, hidden_dim, kernel_size, pad, seam_padding)
 
-    def forward(self, h: Tensor, x: Tensor | list[Tensor], rc: CheapRecompute | None = None) -> Tensor:
-        """``x`` may be given as a list of parts whose channel concatenation is the input. With ``rc``, training
-        keeps the parts instead of their concatenation [h, x] (re-concatenated for the backward pass)."""
-        parts = list(x) if isinstance(x, (list, tuple)) else [x]
-        hx = cheap(rc, _cat_channels, h, *parts)
+    def forward(self, h: Tensor, *x_list: Tensor) -> Tensor:
+        hx = torch.cat([h, *x_list], dim=1)
         z = torch.sigmoid(self.convz(hx))
         r = torch.sigmoid(self.convr(hx))
-        q = torch.tanh(self.convq(torch.cat([r * h, *parts], dim=1)))
+        q = torch.tanh(self.convq(torch.cat([r * h, *x_list], dim=1)))
         return (1 - z) * h + z * q
-
-
-def _cat_channels(*parts: Tensor) -> Tensor:
-    return torch.cat(parts, dim=1)
 
 
 class MotionEncoder(nn.Module):
     """Encodes the sampled correlation and the current estimate into 128 motion channels.
 
-    corr [B, levels*(2r+1), h, w], index [B, 1, h, w] -> [B, 128, h, w] (127 features + the index).
+    corr [B, levels*(2r+1), h, w], index [B, 1, h, w] -> (features [B, 127, h, w], index): the motion channels as
+    their two parts, which the GRU concatenates with its other inputs (no separate 128-channel copy).
     """
 
     def __init__(self, corr_planes: int, seam_padding: SeamPadding = "zeros") -> None:
@@ -102,41 +97,17 @@ class MotionEncoder(nn.Module):
         self.convd2 = PanoConv2d(64, 64, 3, 1, seam_padding)
         self.conv = PanoConv2d(128, 127, 3, 1, seam_padding)
 
-    def forward(self, corr: Tensor, index: Tensor) -> Tensor:
-        return torch.cat(self.features(corr, index), dim=1)
-
-    def features(self, corr: Tensor, index: Tensor, rc: CheapRecompute | None = None) -> list[Tensor]:
-        """The output as its two parts [127 features, index] (concatenated by :meth:`forward`). With ``rc``, the
-        first layers' outputs (a 1x1 conv of the lookups, a 7x7 conv of the index) are recomputed in training."""
-        # In-place ReLUs on fresh conv outputs: conv backward does not need its output, ReLU's uses its own. The
-        # two branches' last ReLU runs on their concatenation, so that training keeps one copy of it, not two.
-        cor = self.convc2(cheap(rc, self._corr_layer, corr))
-        dep = self.convd2(cheap(rc, self._index_layer, index))
+    def forward(self, corr: Tensor, index: Tensor) -> tuple[Tensor, Tensor]:
+        # In-place ReLUs on fresh conv outputs (conv backward does not need its output). The two branches' last ReLU
+        # runs on their concatenation, so that training keeps one copy of it, not two.
+        cor = self.convc2(F.relu(self.convc1(corr), inplace=True))
+        dep = self.convd2(F.relu(self.convd1(index), inplace=True))
         both = F.relu(torch.cat([cor, dep], dim=1), inplace=True)
         del cor, dep  # not held through the 128 -> 127 conv (inference peak memory)
-        return [F.relu(self.conv(both), inplace=True), index]
-
-    def _corr_layer(self, corr: Tensor) -> Tensor:
-        return F.relu(self.convc1(corr), inplace=True)
-
-    def _index_layer(self, index: Tensor) -> Tensor:
-        return F.relu(self.convd1(index), inplace=True)
+        return F.relu(self.conv(both), inplace=True), index
 
 
 MOTION_CHANNELS = 128
-
-
-class MaskHead(nn.Sequential):
-    """The convex-upsampling mask head: hidden [B, 2C, h, w] -> 3x3 conv -> ReLU -> 1x1 conv -> [B, 9 f^2, h, w].
-
-    A ``Sequential`` (state_dict keys ``mask.0`` / ``mask.2`` as the official head) whose hidden layer is
-    recomputed in training with ``rc`` (:mod:`romnistereo.model.recompute`)."""
-
-    def forward(self, x: Tensor, rc: CheapRecompute | None = None) -> Tensor:
-        return self[2](cheap(rc, self._hidden, x))
-
-    def _hidden(self, x: Tensor) -> Tensor:
-        return self[1](self[0](x))
 
 
 class UpdateBlock(nn.Module):
@@ -163,34 +134,29 @@ class UpdateBlock(nn.Module):
         self.encoder = MotionEncoder(corr_planes, seam_padding)
         self.gru = ConvGRU(hidden_dim, MOTION_CHANNELS + context_dim, seam_padding=seam_padding)
         self.depth_head = DepthHead(hidden_dim, hidden_dim=128, output_dim=1, seam_padding=seam_padding)
-        self.mask = MaskHead(
+        # state_dict keys mask.0 / mask.2, as the official head.
+        self.mask = nn.Sequential(
             PanoConv2d(hidden_dim, 128, 3, 1, seam_padding),
             nn.ReLU(inplace=True),
             PanoConv2d(128, factor**2 * 9, 1, 0, seam_padding),
         )
 
     def forward(
-        self, net: Tensor, inp: Tensor, corr: Tensor, index: Tensor, no_upsample: bool = False,
-        recompute: str = "none",
+        self, net: Tensor, inp: Tensor, corr: Tensor, index: Tensor, no_upsample: bool = False
     ) -> tuple[Tensor, Tensor, Tensor | None]:
         """Args: net [B, 2C, h, w] hidden; inp [B, C, h, w] context; corr [B, levels*(2r+1), h, w];
-        index [B, 1, h, w] current estimate (half-sweep units); recompute: in grad mode, what to recompute in the
-        backward pass instead of keeping (:mod:`romnistereo.model.recompute`; same gradients): 'light' the GRU's
-        input concatenation and the motion encoder's first layers, 'cheap' also the heads' hidden layers; any
-        other value ('none', or 'all', where the caller checkpoints the whole block) nothing.
+        index [B, 1, h, w] current estimate (half-sweep units).
 
         Returns (new hidden [B, 2C, h, w], delta index [B, 1, h, w], upsampling mask
         [B, 9*factor^2, h, w] scaled by 0.25, or None with ``no_upsample``).
         """
-        with CheapRecompute(recompute in ("light", "cheap")) as rc:
-            heads = rc if recompute == "cheap" else None
-            with record_function("romni.update.motion_encoder"):
-                motion = self.encoder.features(corr, index, rc)
-            with record_function("romni.update.gru"):
-                net = self.gru(net, [inp, *motion], rc)
-            del motion  # 128 channels: not held through the heads (inference peak memory)
-            with record_function("romni.update.heads"):
-                delta = self.depth_head(net, heads)
-                # Scale the mask to balance gradients (RAFT).
-                mask = None if no_upsample else 0.25 * self.mask(net, heads)
-            return net, delta, mask
+        with record_function("romni.update.motion_encoder"):
+            motion = self.encoder(corr, index)
+        with record_function("romni.update.gru"):
+            net = self.gru(net, inp, *motion)
+        del motion  # 128 channels: not held through the heads (inference peak memory)
+        with record_function("romni.update.heads"):
+            delta = self.depth_head(net)
+            # Scale the mask to balance gradients (RAFT).
+            mask = None if no_upsample else 0.25 * self.mask(net)
+        return net, delta, mask
