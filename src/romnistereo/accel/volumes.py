@@ -39,6 +39,7 @@ from romnistereo.model.generators import (
     OppositeAdaptive,
     PointwiseMLP,
     VolumeGenerator,
+    check_volumes,
 )
 from romnistereo.model.sweep import NUM_CAMERAS
 
@@ -186,11 +187,6 @@ class _OppositeVolumes(torch.autograd.Function):
 
 
 
-def _check_volumes(volumes: list) -> None:
-    if len(volumes) != NUM_CAMERAS:
-        raise ValueError(f"expected {NUM_CAMERAS} cameras' tables, got {len(volumes)}")
-
-
 class FusedForm:
     """The fused form of one volume generator class (stateless; the generator is passed in).
 
@@ -233,7 +229,7 @@ class InterleavingForm(FusedForm):
     @staticmethod
     def combine(gen: VolumeGenerator, gathered: list[list[Tensor]], columns: Tensor, width: int,
                 reference_out: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        _check_volumes(gathered)
+        check_volumes(gathered, "cameras' tables")
         c = gathered[0][0].shape[-1] if gen.channels is None else gen.channels
         s_f, s_r, s_b, s_l = (split_columns(t[0], [c])[0] for t in gathered)
         front, right = Interleaving.masks(width, s_f.device)
@@ -302,7 +298,7 @@ class OppositeAdaptiveForm(FusedForm):
     @staticmethod
     def combine(gen: VolumeGenerator, gathered: list[list[Tensor]], columns: Tensor, width: int,
                 reference_out: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        _check_volumes(gathered)
+        check_volumes(gathered, "cameras' tables")
         s_f, s_r, s_b, s_l = gathered
         return (OppositeAdaptiveForm._blend(gen, gen.reference_mapping, s_f, s_b, reference_out),
                 OppositeAdaptiveForm._blend(gen, gen.target_mapping, s_r, s_l))
@@ -336,7 +332,7 @@ class AllWeightingForm(FusedForm):
     @staticmethod
     def combine(gen: VolumeGenerator, gathered: list[list[Tensor]], columns: Tensor, width: int,
                 reference_out: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        _check_volumes(gathered)
+        check_volumes(gathered, "cameras' tables")
         c = gen.channels
         parts = [split_columns(t[0], [c, c, c]) for t in gathered]  # [S_cam, P_ref,cam, P_tgt,cam] per camera
         vols = [p[0] for p in parts]

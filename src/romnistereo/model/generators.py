@@ -12,6 +12,8 @@ Camera order everywhere is front, right, back, left (cam1..cam4).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from torch import Tensor, nn
 
@@ -73,9 +75,10 @@ class VolumeGenerator(nn.Module):
         raise NotImplementedError
 
 
-def _check_volumes(volumes: list[Tensor]) -> None:
+def check_volumes(volumes: Sequence[object], what: str = "spherical volumes") -> None:
+    """A ValueError unless ``volumes`` has one entry per camera (``what`` names them in the message)."""
     if len(volumes) != NUM_CAMERAS:
-        raise ValueError(f"expected {NUM_CAMERAS} spherical volumes, got {len(volumes)}")
+        raise ValueError(f"expected {NUM_CAMERAS} {what}, got {len(volumes)}")
 
 
 class Interleaving(VolumeGenerator):
@@ -107,7 +110,7 @@ class Interleaving(VolumeGenerator):
         return front, right
 
     def forward(self, volumes: list[Tensor], grids: Tensor) -> tuple[Tensor, Tensor]:
-        _check_volumes(volumes)
+        check_volumes(volumes)
         s_f, s_r, s_b, s_l = volumes
         front, right = self.masks(s_f.shape[3], s_f.device)
         reference = torch.where(front[:, None], s_f, s_b)
@@ -145,7 +148,7 @@ class OppositeAdaptive(VolumeGenerator):
 
     def weights(self, volumes: list[Tensor], grids: Tensor) -> tuple[Tensor, Tensor]:
         """(W_f, W_r), each [B, 1, h, w, n] in (0, 1): the weights of the front and of the right volume."""
-        _check_volumes(volumes)
+        check_volumes(volumes)
         s_f, s_r, s_b, s_l = volumes
         w_f = self._weight(self.reference_mapping, s_f, s_b, (FRONT, BACK), grids)
         w_r = self._weight(self.target_mapping, s_r, s_l, (RIGHT, LEFT), grids)
@@ -181,7 +184,7 @@ class AllWeighting(VolumeGenerator):
 
     def weights(self, volumes: list[Tensor], grids: Tensor) -> tuple[Tensor, Tensor]:
         """(W_ref, W_tgt), each [B, 4, h, w, n], summing to 1 over the camera axis (dim 1)."""
-        _check_volumes(volumes)
+        check_volumes(volumes)
         b, _, h, w, n = volumes[0].shape
         parts = [v.flatten(2) for v in volumes]
         if self.grid_embedding:
