@@ -12,13 +12,13 @@ Every reader raises :class:`DataFileError` naming the file and what to do, never
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import tifffile
+
+from romnistereo.atomic import atomic_write
 
 
 #: The calibration and layout file of a dataset folder.
@@ -68,16 +68,6 @@ def read_image(path: str | Path, expected_size: tuple[int, int] | None = None) -
     return img
 
 
-def _atomic_target(path: Path) -> tuple[int, str]:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
-    # mkstemp creates 0600; give the final file the permissions a plain open() would (0666 minus the umask).
-    umask = os.umask(0)
-    os.umask(umask)
-    os.fchmod(fd, 0o666 & ~umask)
-    return fd, tmp
-
-
 def write_image(path: str | Path, image: np.ndarray) -> None:
     """Write [H, W] grey or [H, W, 3] RGB uint8 as PNG (atomically: a partial file never has the final name)."""
     path = Path(path)
@@ -85,14 +75,8 @@ def write_image(path: str | Path, image: np.ndarray) -> None:
     ok, buf = cv2.imencode(path.suffix or ".png", arr)
     if not ok:
         raise DataFileError(f"{path}: OpenCV could not encode the image")
-    fd, tmp = _atomic_target(path)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buf.tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as tmp:
+        tmp.write_bytes(buf.tobytes())
 
 
 #: A TIFF page may decode to at most this many times its file's size (or to MAX_TIFF_PAGE_FLOOR bytes, whichever is
@@ -154,13 +138,6 @@ def write_invdepth(path: str | Path, invdepth: np.ndarray, thumbnail: np.ndarray
     if thumbnail is None:
         finite = inv[np.isfinite(inv)]
         thumbnail = invdepth_thumbnail(inv, float(finite.max()) if finite.size else 1.0)
-    fd, tmp = _atomic_target(path)
-    os.close(fd)
-    try:
-        with tifffile.TiffWriter(tmp) as tif:
-            tif.write(np.ascontiguousarray(thumbnail, dtype=np.uint8), photometric="rgb")
-            tif.write(inv, photometric="minisblack", compression="zlib")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as tmp, tifffile.TiffWriter(tmp) as tif:
+        tif.write(np.ascontiguousarray(thumbnail, dtype=np.uint8), photometric="rgb")
+        tif.write(inv, photometric="minisblack", compression="zlib")

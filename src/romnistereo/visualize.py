@@ -8,14 +8,14 @@ Every image returned here is ``[H, W, 3] uint8 RGB``. Conventions follow the off
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Sequence
-from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
+from romnistereo.atomic import atomic_write
+from romnistereo.atomic import publish_mode as publish_mode  # re-exported: the apps import it from here
 from romnistereo.geometry import Rig, spherical_rays
 
 #: Inverse depths below this (1/m, i.e. beyond 1000 km) are clamped before taking 1/x: no inf, no division by 0.
@@ -24,13 +24,6 @@ MIN_RENDER_INVDEPTH = 1e-6
 FOV_MARGIN_RAD = 0.05
 #: The official point cloud keeps points nearer than this (m).
 DEFAULT_MAX_DEPTH = 50.0
-
-
-def publish_mode(fd: int) -> None:
-    """Give a ``mkstemp`` file (created 0600) the permissions a plain ``open`` would have under the umask."""
-    mask = os.umask(0)
-    os.umask(mask)
-    os.fchmod(fd, 0o666 & ~mask)
 
 
 def _apply_colormap(unit: np.ndarray, colormap: int, mask: np.ndarray) -> np.ndarray:
@@ -275,15 +268,6 @@ def write_ply(path: str | os.PathLike, points: np.ndarray, colors: np.ndarray) -
         "property float x\nproperty float y\nproperty float z\n"
         "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
     )
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    try:
-        publish_mode(fd)
-        with os.fdopen(fd, "wb") as f:
-            f.write(header.encode("ascii"))
-            f.write(vertex.tobytes())
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as tmp, open(tmp, "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(vertex.tobytes())

@@ -8,6 +8,8 @@ import os
 import platform
 from typing import Any
 
+from romnistereo.atomic import atomic_write
+
 TABLE_COLUMNS = ("case", "backend", "ours_s", "ref_s", "ratio", "ours_peak_mb", "ref_peak_mb", "mem_ratio",
                  "max_abs_diff", "mean_abs_diff")
 
@@ -85,7 +87,5 @@ def _finite(o: Any) -> Any:
 
 def write_json(path: str, report: dict[str, Any]) -> None:
     """Write ``report`` (non-finite numbers as null), replacing ``path`` only once the whole file is written."""
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
+    with atomic_write(path) as tmp, open(tmp, "w") as f:
         json.dump(_finite(report), f, indent=1)
-    os.replace(tmp, path)

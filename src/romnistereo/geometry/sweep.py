@@ -12,13 +12,14 @@ import hashlib
 import math
 import os
 import sys
-import tempfile
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from romnistereo.atomic import atomic_write
 
 from romnistereo.geometry.rig import Rig
 
@@ -185,13 +186,6 @@ def load_or_build_sweep_grids(rig: Rig, spec: SweepSpec, cache_dir: str | Path |
         except (OSError, ValueError) as err:
             warnings.warn(f"{path}: unreadable cached sweep grid ({err}); rebuilding")
     grids = build_sweep_grids(rig, spec)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.save(f, grids.numpy(), allow_pickle=False)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as tmp, open(tmp, "wb") as f:
+        np.save(f, grids.numpy(), allow_pickle=False)
     return grids

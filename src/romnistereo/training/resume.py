@@ -9,13 +9,14 @@ run's ``config.yaml``.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping, Sequence
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import yaml
+
+from romnistereo.atomic import atomic_write
 
 from romnistereo.training.lineage import RUN_CONFIG, RunFolderError
 
@@ -158,8 +159,7 @@ def record_resume(run_dir: Path, checkpoint: Path, step: int, changed: Mapping[s
                              "changed": {k: {"run": a, "now": b} for k, (a, b) in changed.items()}}
     entry.update(extra or {})
     doc["resumes"] = [*(doc.get("resumes") or []), entry]
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(yaml.safe_dump(doc, sort_keys=False))
-    os.replace(tmp, path)
+    with atomic_write(path) as tmp:
+        tmp.write_text(yaml.safe_dump(doc, sort_keys=False))
     return entry
 

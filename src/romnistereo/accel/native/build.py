@@ -24,7 +24,6 @@ import os
 import platform
 import shutil
 import subprocess
-import tempfile
 import threading
 import warnings
 from collections.abc import Callable
@@ -35,6 +34,7 @@ from typing import TypeVar
 
 import torch
 
+from romnistereo.atomic import atomic_write
 from romnistereo.geometry.sweep import default_cache_dir
 
 SOURCE_DIR = Path(__file__).resolve().parent
@@ -80,17 +80,10 @@ def build_library(name: str, cache_dir: str | Path | None = None, compiler: str 
     target = out_dir / f"{name}-{platform.machine()}-{capability}-{digest}.so"
     if target.exists():
         return target
-    out_dir.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{name}-", suffix=".so", dir=out_dir)
-    os.close(fd)
-    try:
-        done = subprocess.run([exe, *flags, "-o", tmp, str(source)], capture_output=True, text=True, timeout=300)
+    with atomic_write(target) as tmp:
+        done = subprocess.run([exe, *flags, "-o", str(tmp), str(source)], capture_output=True, text=True, timeout=300)
         if done.returncode != 0:
             raise NativeBuildError(f"{exe} failed on {source} (exit {done.returncode}):\n{done.stderr[-2000:]}")
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return target
 
 
