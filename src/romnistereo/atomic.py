@@ -37,4 +37,10 @@ def atomic_write(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
-__all__ = ["atomic_write", "publish_mode"]
+def write_text(path: str | os.PathLike, text: str) -> None:
+    """``text`` as the whole of ``path`` (UTF-8), written through :func:`atomic_write`."""
+    with atomic_write(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+
+
+__all__ = ["atomic_write", "publish_mode", "write_text"]

@@ -15,7 +15,6 @@ import numpy as np
 import torch
 
 from romnistereo.atomic import atomic_write
-from romnistereo.atomic import publish_mode as publish_mode  # re-exported: the apps import it from here
 from romnistereo.geometry import Rig, spherical_rays
 
 #: Inverse depths below this (1/m, i.e. beyond 1000 km) are clamped before taking 1/x: no inf, no division by 0.

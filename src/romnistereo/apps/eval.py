@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +25,7 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from romnistereo.apps.common import config_path, register_resolvers
+from romnistereo.atomic import write_text
 from romnistereo.apps.console import metrics_table
 from romnistereo.apps.inference import (
     InferenceError,
@@ -43,7 +43,6 @@ from romnistereo.data.splits import format_frames
 from romnistereo.formats import DataFileError
 from romnistereo.geometry import load_rig
 from romnistereo.metrics import OmniMVSMetrics
-from romnistereo.visualize import publish_mode
 
 log = logging.getLogger(__name__)
 
@@ -120,17 +119,7 @@ def evaluate(
 
 def write_json(path: Path, payload: Any) -> None:
     """Write JSON atomically (a partial file never has the final name)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        publish_mode(fd)
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_text(path, json.dumps(payload, indent=2) + "\n")
 
 
 def run(cfg: DictConfig) -> dict[str, dict[str, float]]:

@@ -45,6 +45,7 @@ from romnistereo.apps.common import (
 )
 from romnistereo.apps.console import metrics_table
 from romnistereo.apps.inference import USER_ERRORS, report_errors
+from romnistereo.atomic import write_text
 from romnistereo.geometry import ConfigError
 from romnistereo.training.callbacks import JobRequeued, RequeueOnSignal
 from romnistereo.training.checkpoint_io import AtomicCheckpointIO
@@ -189,10 +190,7 @@ def save_run_config(cfg: DictConfig, run_dir: Path, lineage: dict[str, Any] | No
         doc["recipe"] = recipe
     if lineage is not None:
         doc["lineage"] = lineage
-    run_dir.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".yaml.tmp")
-    tmp.write_text(yaml.safe_dump(doc, sort_keys=False))
-    os.replace(tmp, path)
+    write_text(path, yaml.safe_dump(doc, sort_keys=False))
 
 
 def _instantiate_logger(key: str, node: DictConfig) -> Any:
@@ -354,23 +352,23 @@ def _run(cfg: DictConfig) -> tuple[Path, dict[str, float]]:
     scalars = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
     if trainer.is_global_zero:
         # The accelerations training ran with (the test's timing below adds its own numbers to the same record).
-        (run_dir / TIMING_FILE).write_text(json.dumps({"backend": module.backend,
-                                                       "accelerations": module.accelerations,
-                                                       "accelerations_skipped": module.accelerations_skipped,
-                                                       "threads": torch.get_num_threads()}, indent=2))
+        write_text(run_dir / TIMING_FILE, json.dumps({"backend": module.backend,
+                                                     "accelerations": module.accelerations,
+                                                     "accelerations_skipped": module.accelerations_skipped,
+                                                     "threads": torch.get_num_threads()}, indent=2))
 
     if cfg.get("test", True) and datamodule.test_names:
         trainer.test(module, datamodule=datamodule)
         results = getattr(module, "test_results", {})
         scalars.update({f"test/{name}/{k}": float(v) for name, values in results.items() for k, v in values.items()})
         if trainer.is_global_zero:
-            (run_dir / METRICS_FILE).write_text(json.dumps(results, indent=2))
-            (run_dir / TIMING_FILE).write_text(json.dumps(getattr(module, "test_timing", {}), indent=2))
+            write_text(run_dir / METRICS_FILE, json.dumps(results, indent=2))
+            write_text(run_dir / TIMING_FILE, json.dumps(getattr(module, "test_timing", {}), indent=2))
             print(metrics_table(results, title=f"test metrics ({cfg.task_name}), % of N"))
             baseline = getattr(module, "test_baseline_results", {})
             if baseline:
                 print(metrics_table(baseline, title="constant predictor (each frame's median GT), for reference"))
-                (run_dir / BASELINE_FILE).write_text(json.dumps(baseline, indent=2))
+                write_text(run_dir / BASELINE_FILE, json.dumps(baseline, indent=2))
     if trainer.is_global_zero:
         print(f"run folder: {run_dir}")
     return run_dir, scalars
