@@ -3,6 +3,7 @@ sleep) before torch loads, unless the user set a policy; importing an applicatio
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -67,8 +68,11 @@ def test_a_console_script_keeps_a_policy_the_user_set(script: str) -> None:
 def test_importing_the_applications_sets_nothing() -> None:
     """Only the entry points set defaults: a program importing an app module keeps its own environment. The
     watcher's own check: calling the entry module's default-setter is seen."""
+    # The SLURM launcher needs its extra (pip install -e '.[slurm]'); without it Hydra never imports that module.
+    extra = {"slurm_launcher": "hydra_plugins.hydra_submitit_launcher"}
     apps = sorted(f"romnistereo.apps.{p.stem}" for p in (REPO / "src" / "romnistereo" / "apps").glob("*.py")
-                  if p.stem not in ("__init__", "__main__"))
+                  if p.stem not in ("__init__", "__main__")
+                  and (p.stem not in extra or importlib.util.find_spec(extra[p.stem]) is not None))
     modules = ["romnistereo.apps", *apps, "romnistereo.apps.entry:set_process_defaults"]
     out = subprocess.run([sys.executable, str(ENVWATCH), *modules], env=_env(None), capture_output=True, text=True,
                          timeout=300, cwd=REPO)
