@@ -108,3 +108,46 @@ def test_killed_runs_resume_to_the_uninterrupted_weights(tiny_dataset: Callable[
         changed = set(entry["changed"])
         assert ("data.num_workers" in changed) == (name == "epoch_end")
         assert changed <= {"data.num_workers", "logger.csv.version"}
+
+
+def _slurm_env(env: dict[str, str], tmp_path: Path, restarts: int) -> dict[str, str]:
+    """A one-process SLURM batch task with a stub ``scontrol`` that records the requeue (SLURM would then restart
+    the job: the test runs the same command again with ``SLURM_RESTART_COUNT``)."""
+    stub = tmp_path / "bin"
+    stub.mkdir(exist_ok=True)
+    (stub / "scontrol").write_text(f'#!/bin/sh\necho "$@" >> {tmp_path / "requeued.txt"}\n')
+    (stub / "scontrol").chmod(0o755)
+    out = {k: v for k, v in env.items() if not k.startswith("SLURM_")}
+    out.update({"SLURM_JOB_ID": "4343", "SLURM_JOB_NAME": "romni-train", "SLURM_NTASKS": "1",
+                "SLURM_NTASKS_PER_NODE": "1", "SLURM_PROCID": "0", "SLURM_LOCALID": "0", "SLURM_NODEID": "0",
+                "SLURM_NODELIST": "localhost", "PATH": f"{stub}{os.pathsep}{env['PATH']}"})
+    if restarts:
+        out["SLURM_RESTART_COUNT"] = str(restarts)
+    return out
+
+
+@pytest.mark.parametrize(("signal_at", "where"), [(5, "mid-epoch"), (7, "on an epoch's last batch")])
+def test_a_requeued_run_ends_with_the_unpreempted_weights(tiny_dataset: Callable[..., Path], tmp_path: Path,
+                                                           signal_at: int, where: str) -> None:
+    root = tiny_dataset(frames=12, test=2).parent
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(HELPERS), os.environ.get("PYTHONPATH")]))}
+    env.pop("HYDRA_FULL_ERROR", None)
+    whole = tmp_path / "whole"
+    assert _run(_command(root, whole), env).returncode == 0
+
+    run_dir = tmp_path / "requeued"
+    signal = ["+callbacks.signal._target_=faults.SignalOnce", f"+callbacks.signal.step={signal_at}",
+              f"+callbacks.signal.marker={tmp_path / 'signalled'}"]
+    first = _run(_command(root, run_dir, *signal), _slurm_env(env, tmp_path, 0))
+    assert first.returncode == 0, first.stderr[-3000:]  # requeued: the job ends without a result
+    assert (tmp_path / "requeued.txt").read_text().split() == ["requeue", "4343"]
+    saved = torch.load(run_dir / "checkpoints" / "requeue.ckpt", map_location="cpu", weights_only=True)
+    assert saved["global_step"] == signal_at + 1  # the signalled step finished, then the save
+    assert not (run_dir / "metrics.json").exists()
+
+    again = _run(_command(root, run_dir, *signal), _slurm_env(env, tmp_path, 1))  # the requeued job
+    assert again.returncode == 0, again.stderr[-3000:]
+    _assert_same_training(_final(whole), _final(run_dir))
+    assert _losses(run_dir) == _losses(whole), where  # each step logged, the signalled one before the save
+    [entry] = yaml.safe_load((run_dir / "config.yaml").read_text())["resumes"]
+    assert entry["how"] == "requeue" and entry["step"] == signal_at + 1 and entry["slurm_restart"] == 1

@@ -55,3 +55,21 @@ class SlowFirstAttempt(SlowSteps):
     def on_train_batch_end(self, *args: object) -> None:
         if os.environ.get("SLURM_RESTART_COUNT", "0") in ("", "0"):
             super().on_train_batch_end(*args)
+
+
+class SignalOnce(L.Callback):
+    """Send this process ``signum`` (by name) at the start of training step ``step``, once (``marker`` as in
+    :class:`KillOnce`): a SLURM signal at a chosen step."""
+
+    def __init__(self, step: int, marker: str, signum: str = "SIGUSR1") -> None:
+        self.step = step
+        self.marker = marker
+        self.signum = signum
+
+    def on_train_batch_start(self, trainer: L.Trainer, *_: object) -> None:
+        import signal
+        from pathlib import Path
+
+        if trainer.global_step == self.step and not Path(self.marker).exists():
+            Path(self.marker).write_text(str(os.getpid()))
+            os.kill(os.getpid(), signal.Signals[self.signum])

@@ -227,16 +227,18 @@ class RequeueOnSignal(L.Callback):
             return
         self._requeue = False
         run_dir = Path(trainer.default_root_dir)
-        # The epoch-end hooks run with the epoch counted as processed; this save is mid-epoch, and a resume from it
-        # must go on with the same epoch.
+        # The epoch-end hooks run with the epoch counted as processed. Cut short, the epoch is not: a resume from
+        # this save must go on with it. After its last batch the save is an epoch-end one, as the checkpoint
+        # callback's.
+        cut_short = 0 if trainer.fit_loop.epoch_loop.batch_progress.is_last_batch else 1
         progress = trainer.fit_loop.epoch_progress
-        progress.current.processed -= 1
-        progress.total.processed -= 1
+        progress.current.processed -= cut_short
+        progress.total.processed -= cut_short
         try:
             trainer.save_checkpoint(run_dir / "checkpoints" / "requeue.ckpt")
         finally:
-            progress.current.processed += 1
-            progress.total.processed += 1
+            progress.current.processed += cut_short
+            progress.total.processed += cut_short
         if trainer.is_global_zero:
             array = os.environ.get("SLURM_ARRAY_JOB_ID")
             job = f"{array}_{os.environ['SLURM_ARRAY_TASK_ID']}" if array else os.environ.get("SLURM_JOB_ID", "")
