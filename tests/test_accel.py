@@ -155,6 +155,20 @@ def _outputs_and_grads(module: nn.Module, case: Case) -> tuple[list[Tensor], lis
     return [o.detach() for o in outputs], [torch.zeros(()) if gr is None else gr for gr in grads]
 
 
+def _assert_same_outputs_and_grads(fast: nn.Module, reference: nn.Module, case: Case, name: str) -> None:
+    ref_out, ref_grads = _outputs_and_grads(reference, case)
+    fast_out, fast_grads = _outputs_and_grads(fast, case)
+    # Winograd and the fused sums change the rounding only: the tolerance is relative to the output scale.
+    for k, (a, b) in enumerate(zip(fast_out, ref_out)):
+        scale = b.abs().max().item() + 1e-6
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * scale, msg=f"{name}: output {k}")
+    # Gradients: a conv bias followed by BatchNorm in training has a true gradient of 0 (rounding noise on both
+    # sides), so the tolerance is relative to the largest gradient of the case.
+    scale = max(g.abs().max().item() for g in ref_grads) + 1e-6
+    for k, (a, b) in enumerate(zip(fast_grads, ref_grads)):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * scale, msg=f"{name}: gradient {k}")
+
+
 def test_every_registered_acceleration_has_a_parity_case() -> None:
     assert {c.acceleration for c in CASES.values()} == {a.name for a in registered()}
 
@@ -167,17 +181,7 @@ def test_acceleration_equals_the_reference(name: str) -> None:
     applied = accelerate(fast, "auto", "cpu")
     assert case.acceleration in applied, f"{case.acceleration} did not engage ({applied})"
     assert refused_accelerations(fast, "auto", "cpu") == []
-    ref_out, ref_grads = _outputs_and_grads(reference, case)
-    fast_out, fast_grads = _outputs_and_grads(fast, case)
-    # Winograd and the fused sums change the rounding only: the tolerance is relative to the output scale.
-    for k, (a, b) in enumerate(zip(fast_out, ref_out)):
-        scale = b.abs().max().item() + 1e-6
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * scale, msg=f"{name}: output {k}")
-    # Gradients: a conv bias followed by BatchNorm in training has a true gradient of 0 (rounding noise on both
-    # sides), so the tolerance is relative to the largest gradient of the case.
-    scale = max(g.abs().max().item() for g in ref_grads) + 1e-6
-    for k, (a, b) in enumerate(zip(fast_grads, ref_grads)):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * scale, msg=f"{name}: gradient {k}")
+    _assert_same_outputs_and_grads(fast, reference, case, name)
     if case.train:
         # The BatchNorm running statistics are updated the same way.
         for (buffer, a), b in zip(fast.named_buffers(), reference.buffers()):
@@ -326,14 +330,7 @@ def test_a_subclassed_or_hooked_submodule_keeps_the_reference_path(name: str,
     refused = refused_accelerations(fast, "auto", "cpu")
     assert len(refused) == 1 and refused[0].startswith(where) and bypass.reason in refused[0], refused
     assert where in caplog.text and bypass.reason in caplog.text
-    ref_out, ref_grads = _outputs_and_grads(reference, case)
-    fast_out, fast_grads = _outputs_and_grads(fast, case)
-    for k, (a, b) in enumerate(zip(fast_out, ref_out)):
-        scale = b.abs().max().item() + 1e-6
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * scale, msg=f"{name}: output {k}")
-    scale = max(g.abs().max().item() for g in ref_grads) + 1e-6
-    for k, (a, b) in enumerate(zip(fast_grads, ref_grads)):
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * scale, msg=f"{name}: gradient {k}")
+    _assert_same_outputs_and_grads(fast, reference, case, name)
     with torch.no_grad():  # the inference paths (the extractor's one image at a time, the fused volume's chunks)
         for k, (a, b) in enumerate(zip(case.run(fast, case.inputs()), case.run(reference, case.inputs()))):
             torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * (b.abs().max().item() + 1e-6),

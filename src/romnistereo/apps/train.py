@@ -49,7 +49,7 @@ from romnistereo.atomic import write_text
 from romnistereo.geometry import ConfigError
 from romnistereo.training.callbacks import JobRequeued, RequeueOnSignal
 from romnistereo.training.checkpoint_io import AtomicCheckpointIO
-from romnistereo.training.lineage import RUN_CONFIG, init_from, newest_checkpoint, run_dir_of
+from romnistereo.training.lineage import RUN_CONFIG, checkpoint_step, init_from, newest_checkpoint, run_dir_of
 from romnistereo.training.module import RomniStereoModule, check_module_config
 from romnistereo.training.precision import apply_precision, precision_plugin
 from romnistereo.training.recipe import recipe_record
@@ -341,8 +341,8 @@ def _run(cfg: DictConfig) -> tuple[Path, dict[str, float]]:
         if resume_ckpt is not None and resumed_changes is not None:
             how = "resume" if cfg.get("resume") else "requeue"
             extra = {"slurm_restart": slurm_restart_count()} if how == "requeue" else {}
-            step = int(torch.load(resume_ckpt, map_location="cpu", weights_only=False).get("global_step", -1))
-            record_resume(run_dir, resume_ckpt, step, resumed_changes, how, {**extra, "code": code_version()})
+            record_resume(run_dir, resume_ckpt, checkpoint_step(resume_ckpt), resumed_changes, how,
+                          {**extra, "code": code_version()})
         if lineage is not None:
             for logger in trainer.loggers:
                 logger.log_hyperparams({"lineage/parent_checkpoint": lineage["parent_checkpoint"],

@@ -44,14 +44,6 @@ def _override_key(override: str) -> str:
     return override.split("=", 1)[0].lstrip("+~")
 
 
-def _resume_value(args: Sequence[str]) -> str | None:
-    for arg in args:
-        if arg.startswith("resume="):
-            value = arg.split("=", 1)[1]
-            return None if value in ("", "null", "None") or "," in value else value
-    return None
-
-
 def _hydra_file(run_dir: Path, name: str) -> Path:
     path = run_dir / ".hydra" / name
     if not path.is_file():
