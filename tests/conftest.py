@@ -40,6 +40,21 @@ GENERATORS = {
 }
 
 
+#: Each ablation row's (volume generator config, context class) as romni-train saves them in config.yaml, written
+#: out by hand from conf/variant and conf/model.
+VARIANT_MODELS = {
+    "interleaving": ({"_target_": "romnistereo.model.Interleaving", "_partial_": True}, "AdaptiveContext"),
+    "all_weighting": ({"_target_": "romnistereo.model.AllWeighting", "_partial_": True, "grid_embedding": False},
+                      "AdaptiveContext"),
+    "no_grid_embedding": ({"_target_": "romnistereo.model.OppositeAdaptive", "_partial_": True,
+                           "grid_embedding": False}, "AdaptiveContext"),
+    "zero_context": ({"_target_": "romnistereo.model.OppositeAdaptive", "_partial_": True, "grid_embedding": True},
+                     "ZeroContext"),
+    "full": ({"_target_": "romnistereo.model.OppositeAdaptive", "_partial_": True, "grid_embedding": True},
+             "AdaptiveContext"),
+}
+
+
 def tiny_camera(cam_id: int, pose: list[float], img_size: tuple[int, int] = TINY_IMG, f: float | None = None) -> OcamCamera:
     """Equidistant lens ``rho = f * angle-from-axis`` (f = height/4 by default: the 220 deg FoV fills the image).
 

@@ -25,17 +25,7 @@ from romnistereo.report.tables import (
     table_markdown,
 )
 
-MODEL = {
-    "interleaving": ({"_target_": "romnistereo.model.Interleaving", "_partial_": True}, "AdaptiveContext"),
-    "all_weighting": ({"_target_": "romnistereo.model.AllWeighting", "_partial_": True, "grid_embedding": False},
-                      "AdaptiveContext"),
-    "no_grid_embedding": ({"_target_": "romnistereo.model.OppositeAdaptive", "_partial_": True,
-                           "grid_embedding": False}, "AdaptiveContext"),
-    "zero_context": ({"_target_": "romnistereo.model.OppositeAdaptive", "_partial_": True, "grid_embedding": True},
-                     "ZeroContext"),
-    "full": ({"_target_": "romnistereo.model.OppositeAdaptive", "_partial_": True, "grid_embedding": True},
-             "AdaptiveContext"),
-}
+from conftest import VARIANT_MODELS
 
 
 #: The ``recipe`` key of a run that follows the paper's recipe (only such runs get an ``ours - paper`` difference).
@@ -49,7 +39,7 @@ def run_config(run_dir: Path, variant: str, channels: int, stage: str, group: st
 
     ``recipe=None`` leaves the key out, as in runs saved before runs recorded their recipe.
     """
-    generator, context = MODEL[variant]
+    generator, context = VARIANT_MODELS[variant]
     extra = {} if recipe is None else {"recipe": recipe}
     return {**extra,
         "task_name": f"{group}_{stage}_C{channels}", "seed": seed, "stage": stage, "group": group, "variant": variant,
@@ -115,7 +105,7 @@ def make_run(root: Path, name: str, variant: str = "full", channels: int = 4, st
 def make_ablation(root: Path) -> dict[str, Path]:
     """Five variants (one value base each), a second seed of the full model, and two runs that did not finish."""
     runs = {}
-    for i, variant in enumerate(MODEL):
+    for i, variant in enumerate(VARIANT_MODELS):
         runs[variant] = make_run(root, f"ablation/{i}", variant, metrics=metrics_for(100.0 * (i + 1)), vis=True)
     runs["full_seed1"] = make_run(root, "ablation/5", "full", metrics=metrics_for(510.0), seed=1)
     runs["full_unfinished"] = make_run(root, "ablation/6", "full", seed=2, epochs_done=3)
@@ -213,7 +203,7 @@ def test_main_table_rows_from_c_and_stage(tmp_path: Path) -> None:
 
 def test_config_and_code_differences_are_reported(tmp_path: Path) -> None:
     root = tmp_path / "runs"
-    for i, variant in enumerate(MODEL):
+    for i, variant in enumerate(VARIANT_MODELS):
         make_run(root, f"a/{i}", variant, metrics=metrics_for(1.0))
     make_run(root, "a/5", "full", metrics=metrics_for(1.0), seed=1, lr=1e-3, commit="b" * 40)
     ablation, _ = build_tables(collect([root]))
@@ -227,7 +217,7 @@ def test_config_and_code_differences_are_reported(tmp_path: Path) -> None:
 
 def test_variant_inferred_from_the_model_settings() -> None:
     # The model parts as romni-train saves them; a built-in name only for an exact match.
-    for variant, (generator, context) in MODEL.items():
+    for variant, (generator, context) in VARIANT_MODELS.items():
         cfg = {"model": {"volume_generator": generator, "context": {"_target_": f"romnistereo.model.{context}",
                                                                     "_partial_": True}}}
         assert infer_variant(cfg) == variant

@@ -19,20 +19,9 @@ from romnistereo.training.variants import (
     recorded_variant,
 )
 
-CONF = Path(__file__).resolve().parents[1] / "conf"
+from conftest import VARIANT_MODELS
 
-#: What each conf/variant option composes to, written out by hand from conf/variant and conf/model.
-EXPECTED = {
-    "full": ({"_target_": "romnistereo.model.OppositeAdaptive", "_partial_": True, "grid_embedding": True},
-             "AdaptiveContext"),
-    "interleaving": ({"_target_": "romnistereo.model.Interleaving", "_partial_": True}, "AdaptiveContext"),
-    "all_weighting": ({"_target_": "romnistereo.model.AllWeighting", "_partial_": True, "grid_embedding": False},
-                      "AdaptiveContext"),
-    "no_grid_embedding": ({"_target_": "romnistereo.model.OppositeAdaptive", "_partial_": True,
-                           "grid_embedding": False}, "AdaptiveContext"),
-    "zero_context": ({"_target_": "romnistereo.model.OppositeAdaptive", "_partial_": True, "grid_embedding": True},
-                     "ZeroContext"),
-}
+CONF = Path(__file__).resolve().parents[1] / "conf"
 
 
 def compose_train(*overrides: str) -> DictConfig:
@@ -44,7 +33,7 @@ def test_builtin_variants_compose_to_their_model_parts() -> None:
     refs = builtin_variant_models()
     assert refs == {name: {"volume_generator": generator,
                            "context": {"_target_": f"romnistereo.model.{context}", "_partial_": True}}
-                    for name, (generator, context) in EXPECTED.items()}
+                    for name, (generator, context) in VARIANT_MODELS.items()}
 
 
 @pytest.mark.parametrize("overrides, expected", [
