@@ -67,23 +67,29 @@ def weight_changes(path: Path) -> list[bool]:
     return [a != b for a, b in zip(shas, shas[1:])]
 
 
-def test_one_rank_nonfinite_skips_on_every_rank(tiny_dataset: Callable[..., Path],
-                                                                    tmp_path: Path) -> None:
+def _skip_run_command(exe: str, root: Path, run_dir: Path, *extra: str) -> list[str]:
+    """Two gloo ranks on the tiny dataset, one epoch, ``module.nonfinite_loss=skip``, a NaN injected on rank 1."""
     from conftest import TINY_EQUI, TINY_N
 
-    exe = shutil.which("romni-train") or str(Path(sys.executable).parent / "romni-train")
-    if not Path(exe).exists():
-        pytest.fail("the romni-train console script is not installed (pip install -e .)")
-    root = tiny_dataset(frames=12, test=2).parent  # 10 train frames: 8 train + 2 val -> 4 steps per rank
-    run_dir = tmp_path / "ddp_run"
-    cmd = [
+    return [
         exe, "trainer=ddp_cpu", "trainer.devices=2", "data=omnithings", f"paths.data_root={root}",
         "data.train_sets=[tiny]", "data.test_sets=[tiny]", f"data.equirect_size=[{TINY_EQUI[0]},{TINY_EQUI[1]}]",
         f"data.num_invdepth={TINY_N}", "data.num_workers=0", "data.augment=false", "data.val_fraction=0.2",
         "model.iters=2", "trainer.max_epochs=1", "trainer.max_time=null", "logger=csv", "callbacks=minimal",
         "module.nonfinite_loss=skip", "test=false", "trainer.enable_model_summary=false",
-        "+callbacks.nan._target_=test_runs_ddp.NaNOnRank", f"hydra.run.dir={run_dir}",
+        "+callbacks.nan._target_=test_runs_ddp.NaNOnRank",
+        *extra, f"hydra.run.dir={run_dir}",
     ]
+
+
+def test_one_rank_nonfinite_skips_on_every_rank(tiny_dataset: Callable[..., Path],
+                                                                    tmp_path: Path) -> None:
+    exe = shutil.which("romni-train") or str(Path(sys.executable).parent / "romni-train")
+    if not Path(exe).exists():
+        pytest.fail("the romni-train console script is not installed (pip install -e .)")
+    root = tiny_dataset(frames=12, test=2).parent  # 10 train frames: 8 train + 2 val -> 4 steps per rank
+    run_dir = tmp_path / "ddp_run"
+    cmd = _skip_run_command(exe, root, run_dir)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(TESTS), os.environ.get("PYTHONPATH", "")]))}
     # Without the joint decision rank 0 would wait in the gradient all-reduce for the 10-minute timeout.
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
@@ -105,21 +111,11 @@ def test_fp16_scaler_skip_on_every_rank_keeps_training(tiny_dataset: Callable[..
                                                           tmp_path: Path) -> None:
     """Under fp16-mixed's GradScaler, a step skipped on every rank leaves the scaler ready for the next step: no
     "unscale_() has already been called" at the step after the skip, and the scale backs off once."""
-    from conftest import TINY_EQUI, TINY_N
-
     exe = shutil.which("romni-train") or str(Path(sys.executable).parent / "romni-train")
     root = tiny_dataset(frames=12, test=2).parent  # 4 steps per rank
     run_dir, trace = tmp_path / "ddp_run", tmp_path / "weights.jsonl"
-    cmd = [
-        exe, "trainer=ddp_cpu", "trainer.devices=2", "data=omnithings", f"paths.data_root={root}",
-        "data.train_sets=[tiny]", "data.test_sets=[tiny]", f"data.equirect_size=[{TINY_EQUI[0]},{TINY_EQUI[1]}]",
-        f"data.num_invdepth={TINY_N}", "data.num_workers=0", "data.augment=false", "data.val_fraction=0.2",
-        "model.iters=2", "trainer.max_epochs=1", "trainer.max_time=null", "logger=csv", "callbacks=minimal",
-        "module.nonfinite_loss=skip", "test=false", "trainer.enable_model_summary=false",
-        "+callbacks.nan._target_=test_runs_ddp.NaNOnRank", "+callbacks.scaler._target_=test_runs_ddp.CPUGradScaler",
-        "+callbacks.trace._target_=test_runs_ddp.WeightTrace", f"+callbacks.trace.path={trace}",
-        f"hydra.run.dir={run_dir}",
-    ]
+    cmd = _skip_run_command(exe, root, run_dir, "+callbacks.scaler._target_=test_runs_ddp.CPUGradScaler",
+                            "+callbacks.trace._target_=test_runs_ddp.WeightTrace", f"+callbacks.trace.path={trace}")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(TESTS), os.environ.get("PYTHONPATH", "")]))}
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
     out = proc.stdout + proc.stderr
