@@ -77,7 +77,7 @@ _MODULE_KEYS: dict[str, tuple[Any, str]] = {
     "eval_iters": (lambda v: _is_whole(v) and v >= 1, "a whole number >= 1"),
     "nonfinite_loss": (lambda v: v in ("raise", "skip"), "raise or skip"),
     "freeze_bn": (lambda v: isinstance(v, bool), "true or false"),
-    "lr_scaling": (lambda v: v is None or v in LR_SCALING_RULES, "null, sqrt or linear"),
+    "lr_scaling": (lambda v: v is None or v in LR_SCALING_RULES, f"null, {' or '.join(LR_SCALING_RULES)}"),
 }
 
 
@@ -178,10 +178,7 @@ class RomniStereoModule(L.LightningModule):
         lr_scaling: str | None = None,
     ) -> None:
         super().__init__()
-        if nonfinite_loss not in ("raise", "skip"):
-            raise ValueError(f"nonfinite_loss must be 'raise' or 'skip', got {nonfinite_loss!r}")
-        if lr_scaling is not None and lr_scaling not in LR_SCALING_RULES:
-            raise ValueError(f"module.lr_scaling={lr_scaling}: expected null, {' or '.join(LR_SCALING_RULES)}")
+        check_module_config({"nonfinite_loss": nonfinite_loss, "lr_scaling": lr_scaling})
         net_cfg = OmegaConf.to_container(net, resolve=True) if isinstance(net, DictConfig) else dict(net)
         self.save_hyperparameters({"net": net_cfg, "lr": lr, "weight_decay": weight_decay, "eps": eps,
                                    "pct_start": pct_start, "schedule_steps": schedule_steps, "loss_gamma": loss_gamma,
