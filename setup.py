@@ -8,6 +8,7 @@ search, so the search is here.
 from setuptools import find_packages, setup
 
 setup(
-    packages=[*find_packages("src"), "hydra_plugins.romnistereo_slurm", "romnistereo.conf"],
+    packages=[*find_packages("src"), "hydra_plugins.romnistereo_slurm", "hydra_plugins.romnistereo_study",
+              "romnistereo.conf"],
     package_dir={"": "src", "romnistereo.conf": "conf"},
 )

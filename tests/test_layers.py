@@ -14,7 +14,8 @@ a sibling on its own layer:
 * ``training``: the Lightning module, callbacks, checkpoints and lineage;
 * ``benchmarking``: the harness behind romni-bench;
 * ``apps``: the Hydra applications and the console entry points;
-* ``report``: romni-report, which reads what the apps wrote.
+* ``report``: romni-report, which reads what the apps wrote;
+* ``study``: romni-study, which reads a sweep's runs (with the report's readers) and launches what it still needs.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("benchmarking",),
     ("apps",),
     ("report",),
+    ("study",),
 )
 RANK = {name: rank for rank, names in enumerate(LAYERS) for name in names}
 

@@ -3,7 +3,8 @@ run:
   dir: ${romni_run_dir:${resume},${paths.runs_dir}/${task_name}/${now:%Y-%m-%d_%H-%M-%S}_${romni_uid:}}
 sweep:
   dir: ${paths.runs_dir}/${task_name}/multirun/${now:%Y-%m-%d_%H-%M-%S}
-  subdir: ${hydra.job.num}
+  # A job that resumes a run (romni-study resume) continues in that run's own folder.
+  subdir: ${romni_sweep_subdir:${resume},${hydra.job.num}}
 output_subdir: ${romni_hydra_subdir:${resume}}
 job:
   chdir: false

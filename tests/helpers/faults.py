@@ -73,3 +73,22 @@ class SignalOnce(L.Callback):
         if trainer.global_step == self.step and not Path(self.marker).exists():
             Path(self.marker).write_text(str(os.getpid()))
             os.kill(os.getpid(), signal.Signals[self.signum])
+
+
+class CellFaults(L.Callback):
+    """Fail or SIGKILL one cell of a sweep: ``ROMNI_FAIL_CELL`` / ``ROMNI_KILL_CELL`` = ``<variant>:<seed>:<step>``
+    (the run of that variant and seed raises / is killed at the start of that step). The variables are set for the
+    first launch only, so a resumed or restarted run trains through."""
+
+    def __init__(self, variant: str, seed: int) -> None:
+        self.cell = f"{variant}:{seed}"
+
+    def on_train_batch_start(self, trainer: L.Trainer, *_: object) -> None:
+        import signal
+
+        for name in ("ROMNI_FAIL_CELL", "ROMNI_KILL_CELL"):
+            cell, _, step = os.environ.get(name, "::").rpartition(":")
+            if cell == self.cell and step and trainer.global_step == int(step):
+                if name == "ROMNI_FAIL_CELL":
+                    raise RuntimeError(f"injected failure of {self.cell} at step {step}")
+                os.kill(os.getpid(), signal.SIGKILL)

@@ -120,6 +120,14 @@ def _run_dir_resolver(resume: object, default: str) -> str:
     return str(run_dir_of(str(resume)))
 
 
+def _sweep_subdir_resolver(resume: object, job_num: object) -> str:
+    # An absolute subdir replaces the sweep folder (os.path.join): a resuming job writes into its own run folder.
+    if _unset(resume):
+        return str(job_num)
+    newest_checkpoint(str(resume))
+    return str(run_dir_of(str(resume)))
+
+
 def _restart_tag(resume: object) -> str | None:
     from datetime import datetime
 
@@ -164,15 +172,17 @@ def _slurm_tasks_resolver(devices: object) -> int:
 
 
 def register_launchers() -> None:
-    """Register ``hydra/launcher=slurm``'s launcher (:mod:`romnistereo.apps.slurm_launcher`) with Hydra, which
-    otherwise finds plugins only by listing ``hydra_plugins`` folders (that misses an editable install). Nothing
-    without the ``slurm`` extra."""
+    """Register the project's Hydra plugins, ``hydra/sweeper=study`` (:mod:`romnistereo.apps.study_sweeper`) and
+    ``hydra/launcher=slurm`` (:mod:`romnistereo.apps.slurm_launcher`, only with the ``slurm`` extra), with Hydra,
+    which otherwise finds plugins only by listing ``hydra_plugins`` folders (that misses an editable install)."""
+    from hydra.core.plugins import Plugins
+    from hydra_plugins.romnistereo_study.sweeper import RomniStudySweeper
+
+    Plugins.instance().register(RomniStudySweeper)
     try:
         from hydra_plugins.romnistereo_slurm.launcher import RomniSlurmLauncher
     except ImportError:
         return
-    from hydra.core.plugins import Plugins
-
     Plugins.instance().register(RomniSlurmLauncher)
 
 
@@ -181,6 +191,7 @@ def register_resolvers() -> None:
     resolvers: dict[str, Callable[..., object]] = {
         "romni_run_dir": _run_dir_resolver,
         "romni_hydra_subdir": _hydra_subdir_resolver,
+        "romni_sweep_subdir": _sweep_subdir_resolver,
         "romni_uid": lambda: str(os.getpid()),
         "romni_log_version": _log_version_resolver,
         "romni_wandb_offline": _wandb_offline_resolver,

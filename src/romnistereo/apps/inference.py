@@ -37,6 +37,7 @@ from romnistereo.model.official import (
     load_state_dict_checked,
 )
 from romnistereo.training.lineage import read_lightning_state
+from romnistereo.training.liveness import RunLockedError
 from romnistereo.training.network import build_network
 
 log = logging.getLogger(__name__)
@@ -64,6 +65,7 @@ USER_ERRORS: tuple[type[BaseException], ...] = (
     DataFileError,
     ConfigError,
     CheckpointMismatchError,
+    RunLockedError,
 )
 
 

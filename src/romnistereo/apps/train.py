@@ -50,6 +50,7 @@ from romnistereo.geometry import ConfigError
 from romnistereo.training.callbacks import JobRequeued, RequeueOnSignal
 from romnistereo.training.checkpoint_io import AtomicCheckpointIO
 from romnistereo.training.lineage import RUN_CONFIG, checkpoint_step, init_from, newest_checkpoint, run_dir_of
+from romnistereo.training.liveness import LOCK_FILE, record_failure, run_lock
 from romnistereo.training.module import RomniStereoModule, check_module_config
 from romnistereo.training.precision import apply_precision, precision_plugin
 from romnistereo.training.recipe import recipe_record
@@ -271,12 +272,12 @@ def _objective(cfg: DictConfig, scalars: dict[str, float]) -> float | None:
 
 def _hydra_files_only(run_dir: Path) -> bool:
     """Whether ``run_dir`` holds nothing but what Hydra writes into a new job's folder (``.hydra/``, the log)."""
-    return run_dir.is_dir() and all(p.name == ".hydra" or p.suffix == ".log" for p in run_dir.iterdir())
+    return run_dir.is_dir() and all(p.name in (".hydra", LOCK_FILE) or p.suffix == ".log" for p in run_dir.iterdir())
 
 
 def _remove_hydra_files(run_dir: Path) -> None:
     shutil.rmtree(run_dir / ".hydra", ignore_errors=True)
-    for log_file in run_dir.glob("*.log"):
+    for log_file in [*run_dir.glob("*.log"), run_dir / LOCK_FILE]:
         log_file.unlink(missing_ok=True)
     with contextlib.suppress(OSError):
         run_dir.rmdir()
@@ -287,9 +288,12 @@ def _run_and_close(cfg: DictConfig) -> tuple[Path, float | None]:
     run_dir = Path(cfg.paths.run_dir)
     # A run refused for its input leaves no run folder behind (Hydra made one for the job before it started).
     new_folder = not cfg.get("resume") and _hydra_files_only(run_dir)
+    # Rank 0 holds the run's lock while it trains (romni-study tells a running run from a killed one by it).
+    lock = contextlib.nullcontext() if _is_child_process() else run_lock(run_dir)
     try:
-        run_dir, scalars = _run(cfg)
-        value = _objective(cfg, scalars)
+        with lock:
+            run_dir, scalars = _run(cfg)
+            value = _objective(cfg, scalars)
         failed = False
         return run_dir, value
     except (*USER_ERRORS, OmegaConfBaseException, HydraException):
@@ -300,6 +304,11 @@ def _run_and_close(cfg: DictConfig) -> tuple[Path, float | None]:
         # SLURM's SIGTERM of the requeue may already have stopped the wandb service: leave wandb alone, so that the
         # process ends with this exit and not with a connection error (the requeued job logs on).
         requeued = True
+        raise
+    except Exception as err:
+        # The run itself failed (not its input): its folder says so and why (a killed run writes nothing).
+        if not _is_child_process() and run_dir.is_dir():
+            record_failure(run_dir, err)
         raise
     finally:
         # A wandb run left open is re-used by the next job of a Hydra multirun (Lightning's WandbLogger takes

@@ -1,0 +1,131 @@
+"""Whether a run is alive, and why it stopped: the run lock and the error record of a run folder.
+
+A training process holds an exclusive ``flock`` on ``<run>/run.lock`` while it runs (rank 0 only). The kernel drops
+the lock when the process ends in any way (an exception, SIGKILL, a node failure on a shared file system that
+supports locks), so "the lock is held" means "a process is running this run" with no stale state to clean up. The
+file also names the SLURM job the process ran in: a requeued job waiting in the queue holds no lock but is still
+alive. A run that raised writes ``<run>/error.log`` (the traceback); a killed run writes nothing.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import shutil
+import socket
+import subprocess
+import time
+import traceback
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO
+
+from romnistereo.atomic import write_text
+
+LOCK_FILE = "run.lock"
+ERROR_LOG = "error.log"
+
+#: squeue states of a job that will still run (or is running) this run.
+_ALIVE_STATES = frozenset({"PENDING", "RUNNING", "CONFIGURING", "COMPLETING", "REQUEUED", "REQUEUE_HOLD",
+                           "REQUEUE_FED", "RESIZING", "SUSPENDED", "STAGE_OUT", "SIGNALING"})
+
+
+class RunLockedError(RuntimeError):
+    """The run is being trained by another process (it holds the run's lock)."""
+
+
+@contextmanager
+def run_lock(run_dir: Path) -> Iterator[None]:
+    """Hold ``<run>/run.lock`` for the duration of the block; the file records pid, host, start time, SLURM job.
+
+    Raises:
+        RunLockedError: another process holds the lock (the same run started twice).
+    """
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / LOCK_FILE
+    handle: IO[str] = path.open("a+")
+    try:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RunLockedError(f"{run_dir} is being trained by another process (it holds {path}); wait for it, or "
+                               "stop it before resuming this run") from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(),
+                                 "slurm_job": os.environ.get("SLURM_JOB_ID")}))
+        handle.flush()
+        yield
+    finally:
+        handle.close()  # releases the lock
+
+
+@dataclass(frozen=True)
+class Activity:
+    """What a run folder says about a process running it."""
+
+    running: bool
+    #: Where the run was last started: unix time (None: never under the lock).
+    started: float | None
+    #: ``slurm job <id> <STATE>`` when a SLURM job that runs this run is still queued or running, else empty.
+    queued: str = ""
+
+
+def run_activity(run_dir: Path) -> Activity:
+    """Whether a process holds the run's lock now, or a SLURM job will run it again (queued after a requeue)."""
+    path = run_dir / LOCK_FILE
+    if not path.is_file():
+        return Activity(False, None)
+    try:
+        with path.open("r") as handle:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return Activity(True, path.stat().st_mtime)
+            text = handle.read()
+    except OSError:
+        return Activity(False, None)
+    try:
+        info = json.loads(text) if text.strip() else {}
+    except ValueError:
+        info = {}
+    started = info.get("started")
+    started = float(started) if isinstance(started, (int, float)) else path.stat().st_mtime
+    job = info.get("slurm_job")
+    state = _slurm_state(str(job)) if job else None
+    if state in _ALIVE_STATES:
+        return Activity(True, started, f"slurm job {job} {state}")
+    return Activity(False, started)
+
+
+def _slurm_state(job: str) -> str | None:
+    squeue = shutil.which("squeue")
+    if squeue is None:
+        return None
+    try:
+        out = subprocess.run([squeue, "-h", "-j", job, "-o", "%T"], capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    lines = out.stdout.split()
+    return lines[0].strip() if out.returncode == 0 and lines else None
+
+
+def record_failure(run_dir: Path, error: BaseException) -> Path:
+    """Write the traceback of ``error`` to ``<run>/error.log`` (replacing an earlier attempt's); return its path."""
+    path = run_dir / ERROR_LOG
+    text = "".join(traceback.format_exception(type(error), error, error.__traceback__))
+    write_text(path, text)
+    return path
+
+
+def last_error(run_dir: Path) -> str | None:
+    """The last line of ``<run>/error.log`` (the exception and its message), or None without one."""
+    path = run_dir / ERROR_LOG
+    try:
+        lines = [line.strip() for line in path.read_text(errors="replace").splitlines() if line.strip()]
+    except OSError:
+        return None
+    return lines[-1] if lines else f"{ERROR_LOG} is empty"
