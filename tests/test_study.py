@@ -1,0 +1,290 @@
+"""romni-study on run folders written by hand: each cell's state, the resume plan, extensions, the plan sweeper,
+the run lock and error record; and (slow) a whole sweep with one job failed and one killed, resumed and extended."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from hydra.errors import HydraException
+
+from romnistereo.apps.study_sweeper import StudySweeper, read_plan
+from romnistereo.study import cli
+from romnistereo.study.launch import extension_cells, resume_plan
+from romnistereo.study.spec import StudyError, study_from_config
+from romnistereo.study.status import FAILED, FINISHED, KILLED, MISSING, RUNNING, study_status
+from romnistereo.training.liveness import RunLockedError, last_error, record_failure, run_activity, run_lock
+
+from conftest import TINY_EQUI, TINY_N
+
+REPO = Path(__file__).resolve().parents[1]
+SWEEPS = REPO / "sweeps"
+FIXED = ["profile=synthetic"]
+
+
+def write_job(folder: Path, variant: str, seed: int, fixed: list[str] = FIXED, state: str = FINISHED,
+              omnithings: float = 5.0, constant: float = 18.0, step: int = 40) -> Path:
+    """A run folder of sweeps/ablation.yaml as a multirun job leaves it (``.hydra/`` files, config, results)."""
+    folder.mkdir(parents=True)
+    (folder / ".hydra").mkdir()
+    sources = [{"path": "romnistereo.conf", "schema": "pkg", "provider": "main"},
+               {"path": str(SWEEPS), "schema": "file", "provider": "command-line"}]
+    (folder / ".hydra" / "hydra.yaml").write_text(yaml.safe_dump({"hydra": {
+        "job": {"config_name": "ablation"}, "runtime": {"config_sources": sources},
+        "overrides": {"hydra": ["hydra.mode=MULTIRUN"], "task": [f"variant={variant}", f"seed={seed}", *fixed]}}}))
+    (folder / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump([f"variant={variant}", f"seed={seed}", *fixed]))
+    (folder / "config.yaml").write_text(yaml.safe_dump({
+        "task_name": "ablation", "seed": seed, "variant": variant, "stage": "pretrain", "model": {"base_channel": 4},
+        "data": {"test_sets": ["omnithings"]}, "trainer": {"max_epochs": -1},
+        "paths": {"runs_dir": str(folder.parents[2])}}))
+    if state in (KILLED, FAILED, FINISHED):
+        (folder / "checkpoints").mkdir()
+        torch.save({"global_step": step}, folder / "checkpoints" / "last.ckpt")
+    if state == FINISHED:
+        (folder / "metrics.json").write_text(json.dumps({"omnithings": {"MAE": omnithings}}))
+        (folder / "baseline_metrics.json").write_text(json.dumps({"omnithings": {"MAE": constant}}))
+    if state == FAILED:
+        try:
+            raise ValueError("loss is nan at step 12")
+        except ValueError as err:
+            record_failure(folder, err)
+    return folder
+
+
+@pytest.fixture
+def runs(tmp_path: Path) -> Path:
+    return Path(os.environ["ROMNI_RUNS_DIR"])
+
+
+def two_variants(runs: Path) -> tuple[list[str], dict[str, Path]]:
+    """sweeps/ablation.yaml with variant=full,interleaving seed=0,1,2: five run folders, one cell without a run."""
+    sweep = runs / "ablation" / "multirun" / "2026-01-01_00-00-00"
+    folders = {
+        "full-0": write_job(sweep / "0", "full", 0),
+        "full-1": write_job(sweep / "1", "full", 1, state=FAILED),
+        "full-2": write_job(sweep / "2", "full", 2, state=KILLED, step=37),
+        "interleaving-0": write_job(sweep / "3", "interleaving", 0, omnithings=19.0),
+        "interleaving-1": write_job(sweep / "4", "interleaving", 1, state=RUNNING),
+        # another study: the same config with other fixed overrides
+        "other": write_job(sweep / "6", "full", 0, fixed=["profile=real"]),
+    }
+    # what Hydra's sweeper saves beside its jobs: the launch's overrides as typed
+    (sweep / "multirun.yaml").write_text(yaml.safe_dump({"hydra": {"overrides": {
+        "task": [*FIXED, "variant=full,interleaving", "seed=0,1,2"]}}}))
+    return [*FIXED, "variant=full,interleaving", "seed=0,1,2"], folders
+
+
+def test_status_names_each_cells_state_and_why(runs: Path) -> None:
+    overrides, folders = two_variants(runs)
+    with run_lock(folders["interleaving-1"]):
+        status = study_status(study_from_config(SWEEPS, "ablation", overrides))
+    states = {(c.values["variant"], c.values["seed"]): c for c in status.cells}
+    assert {k: c.state for k, c in states.items()} == {
+        ("full", "0"): FINISHED, ("full", "1"): FAILED, ("full", "2"): KILLED, ("interleaving", "0"): FINISHED,
+        ("interleaving", "1"): RUNNING, ("interleaving", "2"): MISSING}
+    assert states["full", "1"].run.detail == "ValueError: loss is nan at step 12"
+    assert states["full", "1"].run.log == folders["full-1"] / "error.log"
+    assert states["full", "2"].run.step == 37 and states["full", "2"].resumable
+    # 19.0 against the constant predictor's 18.0: flagged
+    assert states["interleaving", "0"].not_better == ["omnithings"] and states["full", "0"].not_better == []
+    assert status.totals == {FINISHED: 2, RUNNING: 1, FAILED: 1, KILLED: 1, MISSING: 1}
+    assert not status.complete
+    assert status.others == [folders["other"].resolve()]
+
+
+def test_status_command_table_json_and_exit_status(runs: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    overrides, folders = two_variants(runs)
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["status", str(SWEEPS / "ablation.yaml"), *overrides, "--json"])
+    assert exit_info.value.code == 1
+    doc = json.loads(capsys.readouterr().out)
+    # no process holds interleaving-1's lock here: killed before its first checkpoint
+    assert doc["complete"] is False and doc["totals"]["killed"] == 2
+    killed = next(c for c in doc["cells"] if c["cell"] == {"variant": "full", "seed": "2"})
+    assert killed["state"] == "killed" and killed["checkpoint_step"] == 37
+    assert killed["run_dir"] == str(folders["full-2"].resolve())
+    # the runs folder alone finds the same study (the launch's overrides are in the jobs' .hydra files)
+    with pytest.raises(SystemExit):
+        cli.main(["status", str(runs / "ablation" / "multirun")])
+    table = capsys.readouterr().out
+    assert "FAILED" in table and "ValueError: loss is nan at step 12" in table and "MISSING" in table
+    # a study whose cells all finished exits 0 (profile=real: the one run of that study)
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["status", str(SWEEPS / "ablation.yaml"), "profile=real", "variant=full", "seed=0"])
+    assert exit_info.value.code == 0
+
+
+def test_status_refuses_a_missing_sweep_file_by_name(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["status", str(tmp_path / "nope.yaml")])
+    assert exit_info.value.code == 2
+    assert f"{tmp_path / 'nope.yaml'}: no such sweep config file or runs folder" in capsys.readouterr().err
+
+
+def test_resume_plan_continues_killed_runs_and_restarts_failed_and_missing(runs: Path) -> None:
+    overrides, folders = two_variants(runs)
+    with run_lock(folders["interleaving-1"]):
+        plan = resume_plan(study_status(study_from_config(SWEEPS, "ablation", overrides)))
+    assert plan.jobs == [["variant=full", "seed=1"], ["variant=full", "seed=2", f"resume={folders['full-2'].resolve()}"],
+                         ["variant=interleaving", "seed=2"]]
+    assert [(dict(c), kept) for c, _, kept in plan.started] == [
+        ({"variant": "full", "seed": "1"}, folders["full-1"].resolve()), ({"variant": "interleaving", "seed": "2"}, None)]
+
+
+def test_resume_with_nothing_left_says_so_and_launches_nothing(runs: Path, capsys: pytest.CaptureFixture[str]
+                                                               ) -> None:
+    sweep = runs / "ablation" / "multirun" / "t"
+    write_job(sweep / "0", "full", 0)
+    write_job(sweep / "1", "full", 1)
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["resume", str(SWEEPS / "ablation.yaml"), *FIXED, "variant=full", "seed=0,1"])
+    assert exit_info.value.code == 0
+    assert "2 finished; nothing launched" in capsys.readouterr().out
+    assert not (runs / "studies").exists()
+
+
+def test_extension_adds_values_to_every_combination_of_the_other_keys(runs: Path) -> None:
+    study = study_from_config(SWEEPS, "ablation", [*FIXED, "variant=full,interleaving", "seed=0,1"])
+    seeds = extension_cells(study, ["seed=2,3"])
+    assert [dict(c) for c in seeds] == [{"variant": v, "seed": s} for v in ("full", "interleaving") for s in "23"]
+    channels = extension_cells(study, ["model.base_channel=8"])
+    assert study.keys == ("variant", "seed", "model.base_channel")
+    assert {dict(c)["model.base_channel"] for c in study.cells} == {"4"}  # the cells so far: the config's C
+    assert len(channels) == 4 and {dict(c)["model.base_channel"] for c in channels} == {"8"}
+    with pytest.raises(StudyError, match="not Hydra settings"):
+        extension_cells(study, ["hydra/launcher=slurm"])
+
+
+def test_extension_is_recorded_and_counted_once(runs: Path) -> None:
+    overrides = [*FIXED, "variant=full", "seed=0"]
+    study = study_from_config(SWEEPS, "ablation", overrides)
+    study.add_cells(extension_cells(study, ["seed=1"]))
+    study.save()
+    again = study_from_config(SWEEPS, "ablation", overrides)
+    assert [dict(c) for c in again.cells] == [{"variant": "full", "seed": "0"}, {"variant": "full", "seed": "1"}]
+    sweep = runs / "ablation" / "multirun"
+    write_job(sweep / "a" / "0", "full", 1, omnithings=6.0)
+    write_job(sweep / "b" / "0", "full", 1, omnithings=7.0)  # the same cell launched twice: one cell, newest run
+    (status_cells := study_status(again).cells)
+    assert len(status_cells) == 2 and len(status_cells[1].attempts) == 2
+
+
+def test_plan_sweeper_reads_plans_and_refuses_swept_overrides(tmp_path: Path) -> None:
+    plan = tmp_path / "plan.yaml"
+    plan.write_text(yaml.safe_dump({"jobs": [["variant=full", "seed=3"], ["seed=4", "resume=/x"]]}))
+    assert read_plan(plan) == [["variant=full", "seed=3"], ["seed=4", "resume=/x"]]
+    (tmp_path / "bad.yaml").write_text("jobs: 3\n")
+    with pytest.raises(HydraException, match="expected `jobs:` as a list of override lists"):
+        read_plan(tmp_path / "bad.yaml")
+    sweeper = StudySweeper(plan=str(plan))
+    sweeper.config, sweeper.launcher, sweeper.hydra_context = object(), object(), type("C", (), {"config_loader": None})()
+    with pytest.raises(HydraException, match="fixed overrides only"):
+        sweeper.sweep(["seed=0,1"])
+
+
+def test_run_lock_marks_a_run_running_until_its_process_lets_go(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    assert not run_activity(run).running
+    with run_lock(run):
+        assert run_activity(run).running
+        with pytest.raises(RunLockedError, match="is being trained by another process"):
+            with run_lock(run):
+                pass
+    assert not run_activity(run).running and run_activity(run).started is not None
+    # a SIGKILLed holder releases it too
+    proc = subprocess.Popen([sys.executable, "-c", "import sys, time; from pathlib import Path; "
+                             "from romnistereo.training.liveness import run_lock\n"
+                             f"with run_lock(Path({str(run)!r})):\n print('held', flush=True); time.sleep(60)"],
+                            stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "held"
+    assert run_activity(run).running
+    proc.kill()
+    proc.wait()
+    assert not run_activity(run).running
+
+
+def test_error_record_gives_the_exception_line(tmp_path: Path) -> None:
+    try:
+        raise RuntimeError("CUDA out of memory")
+    except RuntimeError as err:
+        path = record_failure(tmp_path, err)
+    assert "Traceback" in path.read_text() and last_error(tmp_path) == "RuntimeError: CUDA out of memory"
+    assert last_error(tmp_path / "none") is None
+
+
+# -- a whole study of real (tiny) runs ---------------------------------------------------------------------------
+
+
+def _tiny(root: Path) -> list[str]:
+    return [f"paths.data_root={root}", f"data.equirect_size=[{TINY_EQUI[0]},{TINY_EQUI[1]}]",
+            f"data.num_invdepth={TINY_N}", "data.num_workers=0", "data.augment=false", "data.val_fraction=0.25",
+            "data.max_val_frames=null", "model.iters=2", "trainer=cpu", "precision=fp32", "trainer.max_epochs=2",
+            "callbacks=minimal", "callbacks.last_checkpoint.every_n_train_steps=2",
+            "trainer.enable_model_summary=false", "data.test_sets=[omnithings]", "logger=csv",
+            "+callbacks.fault._target_=faults.CellFaults", "+callbacks.fault.variant=${variant}",
+            "+callbacks.fault.seed=${seed}"]
+
+
+def _mtimes(folder: Path) -> dict[Path, int]:
+    return {p: p.stat().st_mtime_ns for p in folder.rglob("*") if p.is_file()}
+
+
+@pytest.mark.slow
+def test_a_sweep_with_a_failed_and_a_killed_job_is_resumed_then_extended(tiny_dataset, runs: Path) -> None:
+    root = tiny_dataset("omnithings").parent
+    fixed = _tiny(root)
+    env = {**os.environ, "PYTHONPATH": f"{REPO / 'tests' / 'helpers'}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    from romnistereo.study.launch import romni_train
+
+    # jobs in order full-0, full-1, interleaving-0, interleaving-1 (basic launcher: one process, so the kill is last)
+    first = subprocess.run([*romni_train(), "-m", "--config-dir", str(SWEEPS), "--config-name", "ablation", *fixed,
+                            "variant=full,interleaving", "seed=0,1"], cwd=REPO, capture_output=True, text=True,
+                           env={**env, "ROMNI_FAIL_CELL": "full:1:2", "ROMNI_KILL_CELL": "interleaving:1:3"},
+                           timeout=300)
+    assert first.returncode != 0
+    study_args = [str(SWEEPS / "ablation.yaml"), *fixed, "variant=full,interleaving", "seed=0,1"]
+
+    def study(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "romnistereo.study.cli", *args], cwd=REPO, capture_output=True,
+                              text=True, env=env, timeout=300)
+
+    status = study("status", *study_args, "--json")
+    assert status.returncode == 1, status.stderr[-2000:]
+    cells = {(c["cell"]["variant"], c["cell"]["seed"]): c for c in json.loads(status.stdout)["cells"]}
+    assert {k: c["state"] for k, c in cells.items()} == {("full", "0"): "finished", ("full", "1"): "failed",
+                                                         ("interleaving", "0"): "finished",
+                                                         ("interleaving", "1"): "killed"}
+    assert cells["full", "1"]["detail"] == "RuntimeError: injected failure of full:1 at step 2"
+    assert cells["interleaving", "1"]["checkpoint_step"] == 3
+    untouched = {k: Path(cells[k]["run_dir"]) for k in (("full", "0"), ("interleaving", "0"), ("full", "1"))}
+    before = {k: _mtimes(p) for k, p in untouched.items()}
+
+    resumed = study("resume", *study_args)
+    assert resumed.returncode == 0, (resumed.stdout + resumed.stderr)[-3000:]
+    assert f"resume variant=interleaving seed=1 in its own folder {cells['interleaving', '1']['run_dir']}" \
+        in resumed.stdout
+    assert f"({'its run failed'}; {cells['full', '1']['run_dir']} is kept)" in resumed.stdout
+    assert {k: _mtimes(p) for k, p in untouched.items()} == before  # finished and failed folders untouched
+    after = {(c["cell"]["variant"], c["cell"]["seed"]): c
+             for c in json.loads(study("status", *study_args, "--json").stdout)["cells"]}
+    assert {c["state"] for c in after.values()} == {"finished"}
+    assert after["interleaving", "1"]["run_dir"] == cells["interleaving", "1"]["run_dir"]  # its own folder
+    assert after["full", "1"]["run_dir"] != cells["full", "1"]["run_dir"]
+    config = yaml.safe_load((Path(after["interleaving", "1"]["run_dir"]) / "config.yaml").read_text())
+    assert [r["how"] for r in config["resumes"]] == ["resume"] and config["resumes"][0]["step"] == 3
+
+    again = study("resume", *study_args)
+    assert again.returncode == 0 and "4 finished; nothing launched" in again.stdout
+
+    extended = study("extend", *study_args, "--add", "seed=2")
+    assert extended.returncode == 0, (extended.stdout + extended.stderr)[-3000:]
+    final = json.loads(study("status", *study_args, "--json").stdout)
+    assert final["complete"] and len(final["cells"]) == 6
+    assert sorted((c["cell"]["variant"], c["cell"]["seed"]) for c in final["cells"] if c["cell"]["seed"] == "2") \
+        == [("full", "2"), ("interleaving", "2")]
