@@ -28,10 +28,13 @@ from romnistereo.report.html import render_html
 from romnistereo.report.stats import (
     AblationStats,
     FinetuneEffect,
+    SanityFlag,
     ablation_stats,
     finetune_document,
     finetune_effects,
+    sanity_flags,
     stats_document,
+    stats_markdown,
 )
 from romnistereo.report.tables import (
     Table,
@@ -62,6 +65,8 @@ class GroupReport:
     tables: list[Table]
     stats: AblationStats
     finetune: dict[int, dict[str, dict[str, FinetuneEffect]]]
+    #: Runs and rows not better than the constant predictor (:func:`romnistereo.report.stats.sanity_flags`).
+    sanity: list[SanityFlag] = field(default_factory=list)
 
 
 @dataclass
@@ -77,6 +82,8 @@ class Report:
     unreadable: list[Unreadable] = field(default_factory=list)
     #: The report's own warnings (several recipes, unreadable folders); each table adds its own.
     warnings: list[str] = field(default_factory=list)
+    #: Every group's sanity flags.
+    sanity: list[SanityFlag] = field(default_factory=list)
 
     @property
     def html(self) -> Path:
@@ -141,8 +148,10 @@ def build_report(paths: Sequence[str | Path], out: str | Path, overwrite: bool =
     for group in group_runs(runs):
         tables = build_tables(group.runs, paper)
         by_name = {t.name: t for t in tables}
-        groups.append(GroupReport(group, tables, ablation_stats(by_name["ablation"], paper),
-                                  finetune_effects(by_name["main"])))
+        stats = ablation_stats(by_name["ablation"], paper)
+        # The pairing's warnings (children without a finished parent) join the group's statistics warnings.
+        finetune = finetune_effects(by_name["main"], warnings=stats.warnings)
+        groups.append(GroupReport(group, tables, stats, finetune, sanity_flags(tables)))
     warnings = [w for w in [mixed_recipe_warning([g.group for g in groups])] if w]
     warnings += [f"unreadable run folder {u.path}: {u.reason}; it is in no table" for u in unreadable]
     first = groups[0]
@@ -150,7 +159,8 @@ def build_report(paths: Sequence[str | Path], out: str | Path, overwrite: bool =
 
     def numbers(g: GroupReport) -> dict[str, Any]:
         ablation = {t.name: t for t in g.tables}["ablation"]
-        return {**stats_document(g.stats, ablation), "finetune": finetune_document(g.finetune)}
+        return {**stats_document(g.stats, ablation), "finetune": finetune_document(g.finetune),
+                "sanity": [f.document() for f in g.sanity]}
 
     group_of = {id(r): g.group.index for g in groups for r in g.group.runs}
     summaries = [{**_run_summary(r), "recipe_group": group_of[id(r)]} for r in runs]
@@ -158,6 +168,12 @@ def build_report(paths: Sequence[str | Path], out: str | Path, overwrite: bool =
                 "groups": [{**g.group.document(), **numbers(g)} for g in groups],
                 "unreadable": [{"path": str(u.path), "reason": u.reason} for u in unreadable]}
     document["warnings"] = [*warnings, *first.stats.warnings]
+    # Every group's flags (runs belong to one group each), with the group they were found in.
+    document["sanity"] = [{**f.document(), "recipe_group": g.group.index} for g in groups for f in g.sanity]
+    sanity = [f.text + (f" [recipe group {g.group.index}]" if len(groups) > 1 else "")
+              for g in groups for f in g.sanity]
+    stats_warnings = [w + (f" [recipe group {g.group.index}]" if len(groups) > 1 else "")
+                      for g in groups for w in g.stats.warnings]
     sections = [(_group_title(g, len(groups)), g.tables) for g in groups]
 
     def per_group(render: Any, name: str, comment: str) -> str:
@@ -168,7 +184,10 @@ def build_report(paths: Sequence[str | Path], out: str | Path, overwrite: bool =
 
     texts = {
         "report.md": report_markdown(runs, first.tables, title, sections=sections if len(groups) > 1 else None,
-                                     warnings=warnings, unreadable=[(str(u.path), u.reason) for u in unreadable]),
+                                     warnings=[*warnings, *stats_warnings],
+                                     unreadable=[(str(u.path), u.reason) for u in unreadable], sanity=sanity,
+                                     statistics=[_heading(g, len(groups)) + text for g in groups
+                                                 if (text := stats_markdown(g.stats))]),
         "ablation.md": per_group(table_markdown, "ablation", "##"),
         "main_table.md": per_group(table_markdown, "main", "##"),
         "ablation.tex": per_group(table_latex, "ablation", "%"),
@@ -176,7 +195,8 @@ def build_report(paths: Sequence[str | Path], out: str | Path, overwrite: bool =
         "index.html": render_html(runs, first.tables, paper, title, [str(p) for p in paths], first.stats,
                                   first.finetune, groups=[(_group_title(g, len(groups)), g.group.runs, g.tables,
                                                            g.stats, g.finetune) for g in groups],
-                                  warnings=warnings, unreadable=[(str(u.path), u.reason) for u in unreadable],
+                                  warnings=[*(f"sanity: {t}" for t in sanity), *warnings],
+                                  unreadable=[(str(u.path), u.reason) for u in unreadable],
                                   run_groups={str(r.path): group_of[id(r)] for r in runs}),
         "report.json": json.dumps(_json_safe(document), indent=2, default=str, allow_nan=False) + "\n",
         "runs.json": json.dumps(summaries, indent=2, default=str) + "\n",
@@ -187,7 +207,13 @@ def build_report(paths: Sequence[str | Path], out: str | Path, overwrite: bool =
         path = out / name
         path.write_text(text, encoding="utf-8")
         files.append(path)
-    return Report(out, runs, first.tables, files, first.stats, groups, unreadable, warnings)
+    return Report(out, runs, first.tables, files, first.stats, groups, unreadable, warnings,
+                  [f for g in groups for f in g.sanity])
+
+
+def _heading(group: GroupReport, count: int) -> str:
+    """A line naming the recipe group above its statistics in report.md, when there are several."""
+    return f"*{_group_title(group, count)}*\n\n" if count > 1 else ""
 
 
 def _group_title(group: GroupReport, count: int) -> str:
@@ -226,6 +252,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"  recipe group {group.group.index} ({len(group.group.runs)} runs): {group.group.label}")
     for warning in report.warnings:
         print(f"  warning: {warning}")
+    for flag in report.sanity:
+        print(f"  sanity: {flag.text}")
     for group in report.groups:
         for table in group.tables:
             for warning in table.warnings:

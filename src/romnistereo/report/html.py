@@ -358,8 +358,8 @@ def _finetune_html(effects: Mapping[int, Mapping[str, Mapping[str, FinetuneEffec
                 out.append(
                     f'<tr data-kind="finetune" data-row="C{channels}" data-col="{_e(dataset)}/{_e(metric)}">'
                     f"<td>{channels}</td><td>{_e(DATASET_TITLES.get(dataset, dataset))}</td><td>{_e(metric)}</td>"
-                    f"<td>{e.pretrain.mean:.2f} &plusmn; {e.pretrain.std:.2f} (n={e.pretrain.n})</td>"
-                    f"<td>{e.finetune.mean:.2f} &plusmn; {e.finetune.std:.2f} (n={e.finetune.n})</td>"
+                    f"<td>{e.pretrain.mean:.2f} &plusmn; {fmt(e.pretrain.std)} (n={e.pretrain.n})</td>"
+                    f"<td>{e.finetune.mean:.2f} &plusmn; {fmt(e.finetune.std)} (n={e.finetune.n})</td>"
                     f"<td>{e.diff:+.2f} {interval}</td><td>{_e(e.verdict)}</td></tr>")
     out.append("</table>")
     return "".join(out)
@@ -385,7 +385,7 @@ def _stats_html(stats: AblationStats) -> str:
                 if summary is None:
                     cells.append("<td>-</td>")
                     continue
-                lines = [f"{summary.mean:.2f} &plusmn; {summary.std:.2f} (n={summary.n})"]
+                lines = [f"{summary.mean:.2f} &plusmn; {fmt(summary.std)} (n={summary.n})"]
                 diff = stats.differences.get(variant, {}).get(dataset, {}).get(metric)
                 cls = ""
                 if diff is not None:
@@ -393,7 +393,7 @@ def _stats_html(stats: AblationStats) -> str:
                                 else "[no interval: n &lt; 2]")
                     paper = f"; paper &Delta; {diff.paper_diff:+.2f}" if diff.paper_diff is not None else ""
                     lines.append(f"&Delta; {diff.diff:+.2f} {interval}{paper}")
-                    lines.append(_e(diff.verdict))
+                    lines.append(_e(diff.verdict) + f" (Holm: {_e(diff.verdict_holm)})")
                     cls = _VERDICT_CLASS.get(diff.verdict, "")
                 elif variant == FULL:
                     lines.append("reference")
@@ -409,8 +409,9 @@ def _stats_html(stats: AblationStats) -> str:
         taus = stats.tau.get(dataset, {})
         tau_cells = []
         for metric in metrics:
-            tau, n = taus.get(metric, (None, 0))
-            text = f"&tau; = {tau:+.2f} ({n} rows)" if tau is not None else (f"- ({n} rows)" if n else "no paper value")
+            found = taus.get(metric)
+            text = (f"&tau; = {found.tau:+.2f} ({found.rows} rows, p = {found.p:.2f})" if found and found.tau is not None
+                    else (f"- ({found.rows} rows)" if found else "no paper value"))
             tau_cells.append(f'<td data-table="stats" data-row="tau" data-kind="tau" data-col="{_e(dataset)}/'
                              f'{_e(metric)}">{text}</td>')
         out.append(f"<tr><td>Kendall&rsquo;s &tau; vs the paper</td>{''.join(tau_cells)}</tr></table>")
@@ -424,7 +425,7 @@ def _stats_html(stats: AblationStats) -> str:
 
 def mean_interval(summary: Summary, level: float = LEVEL) -> tuple[float, float] | None:
     """The t interval of a variant's mean over its seeds, or None for a single seed."""
-    if summary.n < 2:
+    if summary.n < 2 or summary.std is None:
         return None
     half = t_quantile(0.5 + level / 2.0, summary.n - 1) * summary.std / math.sqrt(summary.n)
     return summary.mean - half, summary.mean + half

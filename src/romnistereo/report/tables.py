@@ -481,11 +481,14 @@ def runs_markdown(runs: Sequence[RunRecord]) -> str:
 
 def report_markdown(runs: Sequence[RunRecord], tables: Sequence[Table], title: str,
                     sections: Sequence[tuple[str, Sequence[Table]]] | None = None, warnings: Sequence[str] = (),
-                    unreadable: Sequence[tuple[str, str]] = ()) -> str:
-    """The whole report in Markdown: counts, warnings, the tables, the run list.
+                    unreadable: Sequence[tuple[str, str]] = (), sanity: Sequence[str] = (),
+                    statistics: Sequence[str] = ()) -> str:
+    """The whole report in Markdown: counts, sanity flags, warnings, the statistics, the tables, the run list.
 
     ``sections``: (title, tables) per recipe group when the runs follow several recipes (then ``tables`` is
-    unused); ``warnings``: the report's own (several recipes, unreadable folders); ``unreadable``: (folder, why).
+    unused); ``warnings``: the report's own (several recipes, unreadable folders, the statistics'); ``unreadable``:
+    (folder, why); ``sanity``: one line per run or row not better than the constant predictor; ``statistics``:
+    Markdown blocks (the ablation's verdicts) placed before the tables.
     """
     counts: dict[str, int] = {}
     for run in runs:
@@ -493,11 +496,15 @@ def report_markdown(runs: Sequence[RunRecord], tables: Sequence[Table], title: s
     parts = [f"# {title}", "", f"{len(runs)} run folders: " + ", ".join(f"{n} {s}" for s, n in sorted(counts.items())),
              ""]
     groups = list(sections) if sections else [("", tables)]
+    if sanity:
+        parts += ["## Not better than the constant predictor", "", *(f"- {s}" for s in sanity), ""]
     found = [*warnings, *(w for _, group in groups for t in group for w in t.warnings)]
     if found:
         parts += ["## Warnings", "", *(f"- {w}" for w in found), ""]
     if unreadable:
         parts += ["## Unreadable run folders", "", *(f"- `{path}`: {why}" for path, why in unreadable), ""]
+    if statistics:
+        parts += ["## Statistics", "", *statistics, ""]
     for heading, group in groups:
         if heading:
             parts += [f"## {heading}", ""]
