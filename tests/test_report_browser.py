@@ -120,5 +120,5 @@ def test_statistics_and_overlaid_curves_render(tmp_path: Path) -> None:
     assert total >= 3 and drawn == total, dom.body
     stats = dom.cell("stats", "no_grid_embedding", "stats", "omnithings/>1")
     assert stats.startswith("4.00 ± 2.00 (n=3)") and stats.endswith("against the paper"), stats
-    assert dom.cell("stats", "tau", "tau", "omnithings/>1") == "τ = +0.40 (5 rows)"
+    assert dom.cell("stats", "tau", "tau", "omnithings/>1") == "τ = +0.40 (5 rows, p = 0.48)"
     assert dom.cell("ablation", "interleaving", "deviations", "deviations") == "synthetic data; 2 epochs instead of 30"

@@ -25,11 +25,11 @@ import numpy as np
 from scipy import stats as st
 
 from romnistereo.report.collect import METRICS, RunRecord
-from romnistereo.report.planning import SeedsNeeded, holm_adjust, seeds_needed
+from romnistereo.report.planning import ALPHA, SeedsNeeded, holm_adjust, seeds_needed
 from romnistereo.report.tables import ABLATION, CHANNELS, DATASETS, VARIANTS, Table
 
 FULL = "full"
-LEVEL = 0.95
+LEVEL = 1.0 - ALPHA  # 0.95: the intervals; verdicts test at ALPHA (0.05, two-sided)
 PAPERS_DIRECTION, AGAINST_PAPER, NOT_RESOLVED = "paper's direction", "against the paper", "not resolved"
 #: Both groups gave the same number on every seed: there is no spread to test a difference against.
 NO_SPREAD = "not resolved (no spread)"
@@ -160,7 +160,7 @@ def verdict(low: float | None, high: float | None, paper_diff: float | None, spr
 
 
 def holm_verdict(diff: float, p_holm: float | None, paper_diff: float | None, spread: bool = True,
-                 alpha: float = 1.0 - LEVEL) -> str:
+                 alpha: float = ALPHA) -> str:
     """The verdict of a difference whose Holm-adjusted p-value is ``p_holm``: resolved when ``p_holm <= alpha``."""
     if paper_diff is None or paper_diff == 0.0:
         return NO_PAPER_DIRECTION
@@ -321,7 +321,7 @@ def ablation_stats(table: Table, paper: Mapping[tuple[str, str, str, str], float
                 differences[variant].setdefault(dataset, {})[metric] = Difference(
                     found.diff, found.low, found.high, found.df, paper_diff, word, p=found.p,
                     verdict_holm=NO_PAPER_DIRECTION if word == NO_PAPER_DIRECTION else NOT_RESOLVED,
-                    seeds_needed=seeds_needed(found.diff, summary.std, reference.std, alpha=1.0 - LEVEL),
+                    seeds_needed=seeds_needed(found.diff, summary.std, reference.std, alpha=ALPHA),
                     n=(summary.n, reference.n))
     for variant, cells in no_spread.items():
         warnings.append(f"ablation statistics: {variant} and the full model give the same number on every seed on "
@@ -411,7 +411,7 @@ def stats_document(stats: AblationStats, table: Table) -> dict[str, object]:
         "paper": {"ablation": {v: stats.paper.get(v, {}) for v in titles}},
         "differences": {v: {d: {m: x.document() for m, x in per.items()} for d, per in stats.differences[v].items()}
                         for v in stats.differences},
-        "holm": {"family": stats.holm_family, "alpha": round(1.0 - LEVEL, 10),
+        "holm": {"family": stats.holm_family, "alpha": ALPHA,
                  "covers": "every variant x dataset x metric with a paper direction"},
         "tau": {d: {m: t.document() for m, t in per.items()} for d, per in stats.tau.items()},
         "ours_minus_paper": ours_minus_paper,
@@ -423,7 +423,7 @@ def stats_document(stats: AblationStats, table: Table) -> dict[str, object]:
 def _p_text(p: float | None) -> str:
     if p is None:
         return "-"
-    return f"{p:.2g}" if p < 0.001 else f"{p:.3f}"
+    return f"{p:.3g}"
 
 
 def stats_markdown(stats: AblationStats) -> str:
@@ -454,7 +454,7 @@ def stats_markdown(stats: AblationStats) -> str:
         return ""
     lines += ["", f"Welch intervals and p over seeds; Holm's correction over the table's {stats.holm_family} "
               f"differences with a paper direction. Seeds needed: per arm, for a two-sided test at "
-              f"{1.0 - LEVEL:.0%} to resolve the observed difference with power 0.8 given the observed spread.", ""]
+              f"{ALPHA:.0%} to resolve the observed difference with power 0.8 given the observed spread.", ""]
     return "\n".join(lines)
 
 
