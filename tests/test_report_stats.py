@@ -93,7 +93,8 @@ def _p_df2(t: float) -> float:
 
 
 def _p_df4(t: float) -> float:
-    """Two-sided p of Student's t with 4 df, closed form: F(t) = 1/2 + 3/8 t/sqrt(u) (1 - t^2 / (12 u)), u = 1 + t^2/4."""
+    """Two-sided p of Student's t with 4 df, closed form: F(t) = 1/2 + 3/8 t / sqrt(u) (1 - t^2 / (12 u)),
+    u = 1 + t^2 / 4."""
     t, u = abs(t), 1.0 + t * t / 4.0
     return 2.0 * (0.5 - 0.375 * t / math.sqrt(u) * (1.0 - t * t / (12.0 * u)))
 
@@ -136,8 +137,7 @@ def test_paired_interval_by_hand() -> None:
     assert (w.diff, w.df) == (pytest.approx(-5.0), pytest.approx(2.0))
     assert (w.low, w.high) == (pytest.approx(-5.0 - half), pytest.approx(-5.0 + half))
     assert w.p == pytest.approx(_p_df2(-5.0 * math.sqrt(3.0)), rel=1e-9)  # 0.0131
-    # The same numbers unpaired (Welch) do not resolve at 95 %... they do here, but wider: pairing removes the
-    # parents' spread from the interval.
+    # The same numbers unpaired (Welch) give a wider interval: pairing removes the parents' spread.
     assert welch_interval([6.0, 7.0, 8.0], [10.0, 12.0, 14.0]).high > w.high
     assert paired_interval([6.0, 7.0, 8.0], [10.0, 11.0, 12.0]).spread is False  # every pair moved by -4
     with pytest.raises(ValueError, match="pairs"):
@@ -158,7 +158,8 @@ def test_verdicts() -> None:
 
 def test_kendall_tau_by_hand() -> None:
     # Perfect agreement of five rows: tau 1, and only 1 of the 5! orders is as extreme each way: p = 2 / 120.
-    assert kendall_tau([1, 2, 3, 4, 5], [1, 2, 3, 4, 5]) == Tau(pytest.approx(1.0), pytest.approx(2 / 120), 5, TAU_EXACT)
+    assert kendall_tau([1, 2, 3, 4, 5], [1, 2, 3, 4, 5]) == Tau(pytest.approx(1.0), pytest.approx(2 / 120), 5,
+                                                             TAU_EXACT)
     assert kendall_tau([1, 2, 3, 4, 5], [5, 4, 3, 2, 1]).tau == pytest.approx(-1.0)
     # One swapped neighbour pair of 10: (9 - 1) / 10; 1 + 4 orders of 120 have at most one discordant pair.
     assert kendall_tau([1, 2, 3, 4, 5], [1, 3, 2, 4, 5]) == Tau(pytest.approx(0.8), pytest.approx(10 / 120), 5,

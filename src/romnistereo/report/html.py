@@ -410,8 +410,8 @@ def _stats_html(stats: AblationStats) -> str:
         tau_cells = []
         for metric in metrics:
             found = taus.get(metric)
-            text = (f"&tau; = {found.tau:+.2f} ({found.rows} rows, p = {found.p:.2f})" if found and found.tau is not None
-                    else (f"- ({found.rows} rows)" if found else "no paper value"))
+            text = (f"&tau; = {found.tau:+.2f} ({found.rows} rows, p = {fmt(found.p)})"
+                    if found and found.tau is not None else (f"- ({found.rows} rows)" if found else "no paper value"))
             tau_cells.append(f'<td data-table="stats" data-row="tau" data-kind="tau" data-col="{_e(dataset)}/'
                              f'{_e(metric)}">{text}</td>')
         out.append(f"<tr><td>Kendall&rsquo;s &tau; vs the paper</td>{''.join(tau_cells)}</tr></table>")
@@ -419,7 +419,8 @@ def _stats_html(stats: AblationStats) -> str:
                f'&Delta; = variant &minus; full model with its {LEVEL:.0%} Welch interval over the two groups of '
                f'seeds, and the paper&rsquo;s &Delta;. Verdict: the interval excludes 0 on the paper&rsquo;s side '
                f'(paper&rsquo;s direction), on the other side (against the paper), or not at all / fewer than two '
-               f'seeds (not resolved). &tau;: rank agreement of our row means with the paper&rsquo;s numbers.</p>')
+               f'seeds (not resolved); in brackets the verdict with Holm&rsquo;s correction over the table. '
+               f'&tau;: rank agreement of our row means with the paper&rsquo;s numbers (exact p).</p>')
     return "\n".join(out)
 
 
