@@ -494,6 +494,16 @@ def test_finetune_pairs_follow_the_lineage_not_the_folder_order(tmp_path: Path) 
     half = t_quantile(0.975, 2) * 3.0 / math.sqrt(3.0)
     assert (effect.low, effect.high) == pytest.approx((-5.0 - half, -5.0 + half))
     assert effect.verdict == NOT_RESOLVED  # paired by folder order it would be -4, -5, -6: lower
+    # Moved to another folder (copied off the cluster): the lineage names the old paths, and so does each parent's
+    # saved paths.run_dir, so the pairs stay.
+    import shutil
+
+    shutil.copytree(tmp_path / "main_table_pretrain_C4", tmp_path / "moved" / "main_table_pretrain_C4")
+    shutil.copytree(tmp_path / "main_table_finetune_C4", tmp_path / "moved" / "main_table_finetune_C4")
+    main_table = {t.name: t for t in build_tables(collect([tmp_path / "moved"]))}["main"]
+    warnings: list[str] = []
+    moved = finetune_effects(main_table, warnings=warnings)[4]["omnihouse"]["MAE"]
+    assert (moved.low, moved.high, moved.pairs, warnings) == (effect.low, effect.high, 3, [])
 
 
 def test_stage_budgets_in_steps_are_no_config_warning(tmp_path: Path) -> None:
