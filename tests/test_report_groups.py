@@ -175,3 +175,21 @@ def test_unreadable_run_folders_are_listed(tmp_path: Path, capsys: pytest.Captur
     page = (tmp_path / "out" / "index.html").read_text()
     assert f'data-unreadable="{torn.resolve()}"' in page and f'data-unreadable="{headless.resolve()}"' in page
     assert f"`{torn.resolve()}`: config.yaml does not parse" in (tmp_path / "out" / "report.md").read_text()
+
+
+def test_a_cell_launched_twice_counts_once_the_newest_run(tmp_path: Path) -> None:
+    import os
+
+    older = make_run(tmp_path / "runs", "launch1/0", variant="full", seed=1, metrics=metrics_for(1.0))
+    newer = make_run(tmp_path / "runs", "launch2/0", variant="full", seed=1, metrics=metrics_for(3.0))
+    make_run(tmp_path / "runs", "launch1/1", variant="full", seed=2, metrics=metrics_for(5.0))
+    os.utime(older / "metrics.json", (1_000, 1_000))
+    report = build_report([tmp_path / "runs"], tmp_path / "report")
+    (row,) = [r for r in report.tables[0].rows if r.key == "full"]
+    assert sorted(str(r.path) for r in row.runs) == sorted(str(p.resolve()) for p in (newer, tmp_path / "runs" /
+                                                                                      "launch1" / "1"))
+    doc = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert doc["ablation"]["full"]["omnithings"]["MAE"]["n"] == 2
+    assert doc["ablation"]["full"]["omnithings"]["MAE"]["mean"] == pytest.approx((3.0 + 5.0) / 2 + 3)
+    assert any(f"{newer.resolve()} counts, {older.resolve()} does not" in w for w in doc["warnings"])
+    assert {r["path"]: r["status"] for r in doc["runs"]}[str(older.resolve())] == "duplicate"

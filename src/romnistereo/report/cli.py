@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from romnistereo.report.collect import RunRecord, Unreadable, scan
-from romnistereo.report.groups import RecipeGroup, group_runs, mixed_recipe_warning
+from romnistereo.report.groups import RecipeGroup, group_runs, mixed_recipe_warning, one_run_per_cell
 from romnistereo.report.html import render_html
 from romnistereo.report.stats import (
     AblationStats,
@@ -143,6 +143,7 @@ def build_report(paths: Sequence[str | Path], out: str | Path, overwrite: bool =
         found = "".join(f"; unreadable: {u.path}: {u.reason}" for u in unreadable)
         raise ReportError(f"no run folders (a config.yaml saved by romni-train) under "
                           f"{', '.join(map(str, paths))}{found}")
+    duplicates = one_run_per_cell(runs)
     paper = paper_index(load_paper_results())
     groups = []
     for group in group_runs(runs):
@@ -154,6 +155,7 @@ def build_report(paths: Sequence[str | Path], out: str | Path, overwrite: bool =
         groups.append(GroupReport(group, tables, stats, finetune, sanity_flags(tables)))
     warnings = [w for w in [mixed_recipe_warning([g.group for g in groups])] if w]
     warnings += [f"unreadable run folder {u.path}: {u.reason}; it is in no table" for u in unreadable]
+    warnings += duplicates
     first = groups[0]
     by_name = {t.name: t for t in first.tables}
 

@@ -31,8 +31,9 @@ METRICS_FILE = "metrics.json"
 BASELINE_FILE = "baseline_metrics.json"
 TIMING_FILE = "timing.json"
 
-#: Status of a run: only ``finished`` runs enter the tables.
-FINISHED, FAILED, UNFINISHED, UNTESTED = "finished", "failed", "unfinished", "untested"
+#: Status of a run: only ``finished`` runs enter the tables; ``duplicate``: a finished run of a cell (variant, C,
+#: stage, seed, recipe) that has a newer finished run, which counts instead.
+FINISHED, FAILED, UNFINISHED, UNTESTED, DUPLICATE = "finished", "failed", "unfinished", "untested", "duplicate"
 
 #: A run whose folder changed within this many seconds may still be running.
 RECENT_S = 15 * 60

@@ -16,7 +16,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from romnistereo.report.collect import RunRecord
+from romnistereo.report.collect import DUPLICATE, METRICS_FILE, RunRecord
 from romnistereo.report.tables import ABLATION, table_of
 
 #: Keys every run of a group shares (``world_size`` is derived: trainer.devices x trainer.num_nodes).
@@ -125,6 +125,34 @@ def group_runs(runs: Sequence[RunRecord]) -> list[RecipeGroup]:
               for i, (recipe, stages, members) in enumerate(found)]
     _label(groups)
     return groups
+
+
+def one_run_per_cell(runs: Sequence[RunRecord]) -> list[str]:
+    """Count each cell once: of several finished runs with the same variant, C, stage, seed and recipe (a cell
+    launched twice, a study resumed by hand), the newest (by its ``metrics.json``) stays finished and the others
+    become ``duplicate``, naming it. Returns one warning per duplicate."""
+    cells: dict[str, list[RunRecord]] = {}
+    for run in runs:
+        if run.finished:
+            key = _text([recipe_key(run), slot_of(run), stage_key(run), run.variant, run.base_channel, run.seed])
+            cells.setdefault(key, []).append(run)
+    warnings = []
+    for members in cells.values():
+        if len(members) < 2:
+            continue
+        members.sort(key=lambda r: _finished_at(r))
+        kept = members[-1]
+        for run in members[:-1]:
+            run.status, run.reason = DUPLICATE, f"the same cell has a newer finished run, {kept.path}, which counts"
+            warnings.append(f"{run.label}: two finished runs of one cell; {kept.path} counts, {run.path} does not")
+    return warnings
+
+
+def _finished_at(run: RunRecord) -> float:
+    try:
+        return (run.path / METRICS_FILE).stat().st_mtime
+    except OSError:
+        return 0.0
 
 
 def _label(groups: Sequence[RecipeGroup]) -> None:
