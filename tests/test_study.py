@@ -288,3 +288,54 @@ def test_a_sweep_with_a_failed_and_a_killed_job_is_resumed_then_extended(tiny_da
     assert final["complete"] and len(final["cells"]) == 6
     assert sorted((c["cell"]["variant"], c["cell"]["seed"]) for c in final["cells"] if c["cell"]["seed"] == "2") \
         == [("full", "2"), ("interleaving", "2")]
+
+
+def _ablation_runs(runs: Path, values: dict[str, list[float]]) -> None:
+    sweep = runs / "ablation" / "multirun" / "r"
+    job = 0
+    for variant, maes in values.items():
+        for seed, mae in enumerate(maes):
+            write_job(sweep / str(job), variant, seed, omnithings=mae)
+            job += 1
+    (sweep / "multirun.yaml").write_text(yaml.safe_dump({"hydra": {"overrides": {
+        "task": [*FIXED, f"variant={','.join(values)}", "seed=0,1,2"]}}}))
+
+
+def test_until_resolved_adds_seeds_to_the_open_comparisons_only(runs: Path, capsys: pytest.CaptureFixture[str]
+                                                                ) -> None:
+    from romnistereo.study.rounds import comparisons, until_resolved
+
+    # all_weighting is far from full (resolved even at alpha / R); zero_context is within the seeds' spread
+    _ablation_runs(runs, {"all_weighting": [10.0, 10.4, 10.8], "zero_context": [5.3, 5.0, 5.6],
+                          "full": [5.0, 5.4, 5.2]})
+    args = [*FIXED, "variant=all_weighting,zero_context,full", "seed=0,1,2"]
+    study = study_from_config(SWEEPS, "ablation", args)
+    name, found = comparisons(study_status(study))
+    assert name == "omnithings/MAE"
+    by_variant = {c.variant: c for c in found}
+    assert by_variant["all_weighting"].diff == pytest.approx(5.2) and by_variant["all_weighting"].p < 1e-3
+    assert by_variant["zero_context"].needed.per_arm > 3
+    assert until_resolved(study, max_seeds=7, per_round=2, dry_run=True) == 0
+    out = capsys.readouterr().out
+    # three seeds now, rounds of two up to seven: R = 3 looks, each at 0.05 / 3
+    assert "look 1 of 3 (Holm at alpha / 3 = 0.0167)" in out
+    assert "[resolved] all_weighting" in out and "[open] zero_context" in out
+    assert "round 1: seeds 3, 4 for zero_context, full (4 runs)" in out
+    assert "variant=zero_context seed=3" in out and "variant=all_weighting seed=3" not in out
+
+
+def test_until_resolved_stops_at_max_seeds_and_keeps_its_plan(runs: Path, capsys: pytest.CaptureFixture[str]
+                                                              ) -> None:
+    from romnistereo.study.rounds import until_resolved
+
+    _ablation_runs(runs, {"zero_context": [5.3, 5.0, 5.6], "full": [5.0, 5.4, 5.2]})
+    args = [*FIXED, "variant=zero_context,full", "seed=0,1,2"]
+    assert until_resolved(study_from_config(SWEEPS, "ablation", args), max_seeds=3) == 0
+    assert "--max-seeds 3 reached: zero_context stay unresolved" in capsys.readouterr().out
+    study = study_from_config(SWEEPS, "ablation", args)
+    assert study.until_resolved["looks"] == 1 and len(study.until_resolved["history"]) == 1
+    # asked again without new seeds: the look stands, no second look spends alpha again
+    assert until_resolved(study, max_seeds=3) == 0
+    assert "look 1 of 1 stands" in capsys.readouterr().out
+    with pytest.raises(StudyError, match="planned with --max-seeds 3"):
+        until_resolved(study_from_config(SWEEPS, "ablation", args), max_seeds=9)

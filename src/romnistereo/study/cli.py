@@ -54,11 +54,13 @@ def _search(target: str) -> list[Path] | None:
 def cmd_status(args: argparse.Namespace) -> int:
     statuses: list[StudyStatus] = [study_status(s, _search(args.target)) for s in _studies(args.target,
                                                                                              args.overrides)]
+    from romnistereo.study.rounds import verdict_lines, verdicts_document
+
     if args.json:
-        docs = [status_document(s) for s in statuses]
+        docs = [{**status_document(s), "comparisons": verdicts_document(s)} for s in statuses]
         print(json.dumps(docs[0] if len(docs) == 1 else docs, indent=2))
     else:
-        print("\n\n".join(status_table(s) for s in statuses))
+        print("\n\n".join("\n".join([status_table(s), *verdict_lines(s)]) for s in statuses))
     return 0 if all(s.complete for s in statuses) else 1
 
 

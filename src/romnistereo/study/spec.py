@@ -155,6 +155,8 @@ class Study:
     runs_dir: Path
     #: What the record adds: launches made by romni-study (for the report of what ran when).
     launches: list[dict[str, Any]] = field(default_factory=list)
+    #: The plan of ``extend --until-resolved`` (looks planned, made, what each resolved), once there is one.
+    until_resolved: dict[str, Any] | None = None
 
     @property
     def name(self) -> str:
@@ -194,7 +196,8 @@ class Study:
         """Write the study's record (config, identity, cells, launches) to ``<folder>/study.yaml``."""
         doc = {"config_dir": str(self.config_dir), "config_name": self.config_name, "fixed": list(self.fixed),
                "identity": list(self.identity), "hydra": list(self.hydra), "keys": list(self.keys),
-               "defaults": self.defaults, "cells": [dict(c) for c in self.cells], "launches": self.launches}
+               "defaults": self.defaults, "cells": [dict(c) for c in self.cells], "launches": self.launches,
+               "until_resolved": self.until_resolved}
         path = self.folder / RECORD
         path.parent.mkdir(parents=True, exist_ok=True)
         write_text(path, yaml.safe_dump(doc, sort_keys=False))
@@ -218,6 +221,7 @@ class Study:
             cells.append(tuple((k, values.get(k, self.defaults.get(k, ""))) for k in self.keys))
         self.add_cells(cells)
         self.launches = list(doc.get("launches") or [])
+        self.until_resolved = doc.get("until_resolved") or None
         if not self.hydra and doc.get("hydra"):
             self.hydra = tuple(doc["hydra"])
 
