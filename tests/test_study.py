@@ -21,7 +21,7 @@ from romnistereo.study.spec import StudyError, study_from_config
 from romnistereo.study.status import FAILED, FINISHED, KILLED, MISSING, RUNNING, study_status
 from romnistereo.training.liveness import RunLockedError, last_error, record_failure, run_activity, run_lock
 
-from conftest import TINY_EQUI, TINY_N
+from conftest import TINY_EQUI, TINY_N, VARIANT_MODELS
 
 REPO = Path(__file__).resolve().parents[1]
 SWEEPS = REPO / "sweeps"
@@ -40,7 +40,9 @@ def write_job(folder: Path, variant: str, seed: int, fixed: list[str] = FIXED, s
         "overrides": {"hydra": ["hydra.mode=MULTIRUN"], "task": [f"variant={variant}", f"seed={seed}", *fixed]}}}))
     (folder / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump([f"variant={variant}", f"seed={seed}", *fixed]))
     (folder / "config.yaml").write_text(yaml.safe_dump({
-        "task_name": "ablation", "seed": seed, "variant": variant, "stage": "pretrain", "model": {"base_channel": 4},
+        "task_name": "ablation", "seed": seed, "variant": variant, "stage": "pretrain",
+        "model": {"base_channel": 4, "volume_generator": VARIANT_MODELS[variant][0],
+                  "context": {"_target_": f"romnistereo.model.{VARIANT_MODELS[variant][1]}", "_partial_": True}},
         "data": {"test_sets": ["omnithings"]}, "trainer": {"max_epochs": -1},
         "paths": {"runs_dir": str(folder.parents[2])}}))
     if state in (KILLED, FAILED, FINISHED):
@@ -114,6 +116,9 @@ def test_status_command_table_json_and_exit_status(runs: Path, capsys: pytest.Ca
         cli.main(["status", str(runs / "ablation" / "multirun")])
     table = capsys.readouterr().out
     assert "FAILED" in table and "ValueError: loss is nan at step 12" in table and "MISSING" in table
+    # interleaving's one finished seed (19.0 against 18.0) makes its row's mean not better either
+    assert "NOT BETTER THAN THE CONSTANT PREDICTOR: ablation row interleaving (mean of 1 run): omnithings MAE " \
+        "19.00 is not better than the constant predictor's 18.00" in table
     # a study whose cells all finished exits 0 (profile=real: the one run of that study)
     with pytest.raises(SystemExit) as exit_info:
         cli.main(["status", str(SWEEPS / "ablation.yaml"), "profile=real", "variant=full", "seed=0"])

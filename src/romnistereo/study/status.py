@@ -16,6 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from romnistereo.report.collect import FAILED, FINISHED, UNTESTED, RunRecord, read_run, scan_run_dirs
+from romnistereo.report.stats import sanity_flags
+from romnistereo.report.tables import build_tables
 from romnistereo.study.spec import Cell, Study, StudyError, read_job_files, run_cell, study_from_config
 from romnistereo.training.lineage import RUN_CONFIG, RunFolderError, checkpoint_step, newest_checkpoint
 from romnistereo.training.liveness import ERROR_LOG, last_error, run_activity
@@ -182,6 +184,14 @@ def studies_in(folder: Path) -> list[Study]:
     return list(found.values())
 
 
+def row_flags(status: StudyStatus) -> list[str]:
+    """The report rows (a variant's, a C's mean over its finished cells) not better than the constant predictor."""
+    records = [c.run.record for c in status.cells if c.state == FINISHED and c.run is not None]
+    if not records:
+        return []
+    return [f.text for f in sanity_flags(build_tables(records)) if f.run is None]
+
+
 def describe(cell: CellStatus) -> str:
     """The detail column of a cell: what the counted run says, and the earlier runs kept."""
     if cell.run is None:
@@ -213,6 +223,7 @@ def status_document(status: StudyStatus) -> dict[str, Any]:
                    "attempts": [{"run_dir": str(a.path), "state": a.state, "detail": a.detail} for a in c.attempts]}
                   for c in status.cells],
         "other_runs": [str(p) for p in status.others],
+        "rows_not_better_than_constant": row_flags(status),
     }
 
 
@@ -229,6 +240,9 @@ def status_table(status: StudyStatus, columns: Iterable[str] | None = None) -> s
     lines.append(f"study {status.study.title}: {len(status.cells)} cells, " +
                  ", ".join(f"{n} {s}" for s, n in totals.items() if n) +
                  (" - complete" if status.complete else " - not complete"))
+    flags = row_flags(status)
+    if flags:
+        lines.append("NOT BETTER THAN THE CONSTANT PREDICTOR: " + "; ".join(flags))
     if status.others:
         lines.append(f"{len(status.others)} run(s) of {status.study.config_name} with other fixed overrides are not "
                      "part of this study (romni-study status <their folder> shows theirs)")
