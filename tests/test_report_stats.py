@@ -271,8 +271,8 @@ def test_bars_show_each_variants_interval(seeds: Path, paper: dict[tuple[str, st
 def test_axis_ticks_are_round() -> None:
     from romnistereo.report.html import log_ticks, nice_ticks
 
-    assert nice_ticks(0.0, 82.0) == [0.0, 25.0, 50.0, 75.0]
-    assert nice_ticks(0.5, 1.0) == [0.6, 0.8, 1.0]
+    assert nice_ticks(0.0, 82.0) == [0.0, 20.0, 40.0, 60.0, 80.0]
+    assert nice_ticks(0.5, 1.0) == [0.5, 0.6, 0.7, 0.8, 0.9, 1.0]
     assert [round(10 ** t, 9) for t in log_ticks(0.0, 1.0)] == [1.0, 2.0, 5.0, 10.0]
     assert [round(10 ** t, 9) for t in log_ticks(-4.0, 1.0)] == [1e-4, 1e-3, 1e-2, 0.1, 1.0, 10.0]
 

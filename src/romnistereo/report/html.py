@@ -1,11 +1,15 @@
 """A self-contained HTML dashboard: one file, images as base64 data URIs, curves as inline SVG, no network.
 
-Sections: warnings, unreadable run folders, then per recipe group (one section each when the runs follow several
-recipes) the two tables (ours / paper / difference or the deviations from the paper's recipe, run time
-beside the paper's), the ablation's statistics per dataset (mean +- std (n), difference to the full model with its
-interval, verdict, Kendall's tau), the ablation's learning curves overlaid (train loss, validation MAE, learning
-rate), inference time per run, a qualitative figure per table (the runs' newest validation figures, one row per
-dataset as in the paper), the list of runs with their status and recipe, and training / validation curves per run.
+The first screen gives the answer: the study's status (how many runs finished, failed, are unfinished) and its
+verdicts (per ablation variant the difference to the full model on the headline metric, the first test set's MAE,
+with its interval, the verdict, the Holm-corrected verdict, seeds done and seeds needed where the statistics give
+them). Then warnings and unreadable run folders, then per recipe group (one section each when the runs follow several
+recipes) the two tables (ours / paper / difference or the deviations from the paper's recipe, run time beside the
+paper's; a table without runs, and the rows without runs of the others, folded away), the ablation's statistics per
+dataset (mean +- std (n), difference to the full model with its interval, verdict, Kendall's tau), the ablation's
+learning curves overlaid (train loss, validation MAE, learning rate), inference time per run, a qualitative figure
+per table (the runs' newest validation figures, scaled to their display size, one row per dataset as in the paper),
+the list of runs with their status and recipe, and training / validation curves per run.
 """
 
 from __future__ import annotations
@@ -17,9 +21,13 @@ from collections.abc import Mapping, Sequence
 from datetime import datetime
 from pathlib import Path
 
-from romnistereo.report.collect import METRICS, RunRecord
+import cv2
+import numpy as np
+
+from romnistereo.report.collect import FAILED, FINISHED, METRICS, UNFINISHED, UNTESTED, RunRecord
 from romnistereo.report.stats import FULL, LEVEL, AblationStats, FinetuneEffect, Summary, t_quantile
 from romnistereo.report.tables import (
+    ABLATION,
     DATASET_TITLES,
     MAIN,
     PAPER_MACHINE,
@@ -38,28 +46,47 @@ from romnistereo.report.tables import (
 
 _COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 _MAX_POINTS = 400
+#: CSS width of a qualitative figure, and the pixel density it is embedded for (a 2x display stays sharp).
+QUAL_WIDTH = 300
+PIXEL_RATIO = 2
+#: The headline metric of the verdicts (on the runs' first test set).
+HEADLINE_METRIC = "MAE"
 
 _CSS = """
 body { font-family: -apple-system, 'Segoe UI', Helvetica, Arial, sans-serif; margin: 1.5em; color: #222; }
-h1 { font-size: 1.5em; } h2 { margin-top: 1.6em; border-bottom: 1px solid #ccc; } h3 { margin-bottom: .3em; }
+h1 { font-size: 1.4em; margin: 0 0 .3em; } h2 { margin-top: 1.6em; border-bottom: 1px solid #ccc; }
+h3 { margin-bottom: .3em; }
+p, li, .warn, .sanity, summary { overflow-wrap: anywhere; }
+.wide { max-width: 100%; overflow-x: auto; }
 table.num { border-collapse: collapse; font-size: 12px; margin: .5em 0 1em; }
 table.num th, table.num td { border: 1px solid #ddd; padding: 2px 6px; text-align: right; white-space: nowrap; }
 table.num th:first-child, table.num td:first-child { text-align: left; }
+table#runs td, table#runs th { white-space: normal; }
+table#runs td.path { overflow-wrap: anywhere; min-width: 12em; text-align: left; }
+table.stats td { white-space: normal; }
 tr.ours td { background: #f4f8ff; font-weight: 600; } tr.paper td { color: #555; } tr.diff td { color: #555; }
 td.better { color: #137333 !important; } td.worse { color: #b3261e !important; }
 tr.section td { background: #eee; font-style: italic; text-align: left; }
 .status-finished { color: #137333; } .status-failed { color: #b3261e; font-weight: 600; }
 .status-unfinished, .status-untested { color: #a15c00; font-weight: 600; }
+#status { font-size: 15px; margin: .4em 0; } #status p { margin: .2em 0; }
+#verdicts h2 { margin-top: .6em; } #verdicts h3 { font-size: 1em; margin: .6em 0 0; } table.verdicts { font-size: 13px; }
+table.verdicts td.verdict, table.verdicts th.verdict { text-align: left; }
 .warn { background: #fff4e5; border-left: 4px solid #f0a020; padding: .4em .8em; margin: .3em 0; }
-.curves { display: flex; flex-wrap: wrap; gap: 12px; } .curves figure { margin: 0; }
+.sanity { background: #fdecea; border-left: 4px solid #b3261e; padding: .4em .8em; margin: .3em 0; }
+details.fold { margin: .5em 0 1em; } details.fold > summary { cursor: pointer; color: #444; }
+.curves { display: flex; flex-wrap: wrap; gap: 12px; } .curves figure { margin: 0; max-width: 100%; }
+svg.chart { max-width: 100%; height: auto; }
 figcaption { font-size: 12px; color: #444; }
-table.qual td { vertical-align: top; text-align: center; font-size: 11px; padding: 3px; }
-table.qual img { width: 300px; display: block; image-rendering: auto; }
+table.qual { table-layout: fixed; border-collapse: collapse; }
+table.qual td, table.qual th { vertical-align: top; text-align: center; font-size: 11px; padding: 3px; }
+table.qual img { width: 100%; max-width: 300px; height: auto; display: block; margin: 0 auto; image-rendering: auto; }
 .small { font-size: 12px; color: #555; }
 """
 
-# Sets data-images-loaded="<ok>/<total>" on <body> once every image reports a decoded size, and
-# data-charts-drawn="<ok>/<total>" for the SVG charts laid out with a size and lines (checked by the browser test);
+# Sets data-images-loaded="<ok>/<total>" on <body> once every image reports a decoded size,
+# data-charts-drawn="<ok>/<total>" for the SVG charts laid out with a size and lines, and data-layout (JSON: the
+# viewport, the document's scroll width, the page boxes of the elements marked data-box) for the browser test;
 # a failed image counts as not ok.
 _SCRIPT = """
 window.addEventListener('load', function () {
@@ -72,6 +99,15 @@ window.addEventListener('load', function () {
     return box.width > 0 && box.height > 0 && c.querySelectorAll('polyline, circle, rect.bar').length > 0;
   }).length;
   document.body.setAttribute('data-charts-drawn', drawn + '/' + charts.length);
+  var boxes = {};
+  document.querySelectorAll('[data-box]').forEach(function (el) {
+    var b = el.getBoundingClientRect();
+    boxes[el.getAttribute('data-box')] = {top: b.top + window.scrollY, bottom: b.bottom + window.scrollY,
+                                         left: b.left, right: b.right, height: b.height};
+  });
+  document.body.setAttribute('data-layout', JSON.stringify({
+    viewport: [window.innerWidth, window.innerHeight], scrollWidth: document.documentElement.scrollWidth,
+    clientWidth: document.documentElement.clientWidth, boxes: boxes}));
   document.body.setAttribute('data-rendered', 'true');
 });
 """
@@ -81,12 +117,26 @@ def _e(text: object) -> str:
     return html.escape(str(text), quote=True)
 
 
-def data_uri(path: Path) -> str | None:
-    """A PNG as a ``data:`` URI, or None when it cannot be read."""
+def data_uri(path: Path, max_width: int | None = None) -> str | None:
+    """An image as a PNG ``data:`` URI, scaled down (area interpolation) to at most ``max_width`` pixels wide;
+    None when it cannot be read. An image already that narrow is embedded as its own bytes."""
     try:
-        return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode("ascii")
+        raw = path.read_bytes()
     except OSError:
         return None
+    if max_width is not None:
+        image = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            return None
+        height, width = image.shape[:2]
+        if width > max_width:
+            size = (max_width, max(1, round(height * max_width / width)))
+            ok, encoded = cv2.imencode(".png", cv2.resize(image, size, interpolation=cv2.INTER_AREA),
+                                       [cv2.IMWRITE_PNG_COMPRESSION, 9])
+            if not ok:
+                return None
+            raw = encoded.tobytes()
+    return "data:image/png;base64," + base64.b64encode(raw).decode("ascii")
 
 
 def _thin(points: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
@@ -97,42 +147,107 @@ def _thin(points: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
     return [finite[int(i * stride)] for i in range(_MAX_POINTS)] + [finite[-1]]
 
 
+def nice_step(lo: float, hi: float, count: int = 5) -> float:
+    """The smallest step of 1, 2 or 5 x 10^k that cuts [lo, hi] into at most ``count`` intervals."""
+    raw = (hi - lo) / max(1, count)
+    power = 10.0 ** math.floor(math.log10(raw))
+    return next(m * power for m in (1.0, 2.0, 5.0, 10.0) if m * power >= raw * (1 - 1e-9))
+
+
 def nice_ticks(lo: float, hi: float, count: int = 5) -> list[float]:
-    """Round tick values (1, 2, 2.5, 5 x 10^k steps) covering [lo, hi] with about ``count`` ticks."""
+    """Round tick values (multiples of a 1-2-5 x 10^k step, :func:`nice_step`) inside [lo, hi]: about ``count``
+    intervals, e.g. 0, 2000, ..., 10000 for [0, 10000] and 11.2, 11.22, ..., 11.3 for [11.2, 11.3]."""
     if not (math.isfinite(lo) and math.isfinite(hi)) or hi <= lo:
         return [lo]
-    raw = (hi - lo) / max(1, count - 1)
-    power = 10.0 ** math.floor(math.log10(raw))
-    step = next(m * power for m in (1.0, 2.0, 2.5, 5.0, 10.0) if m * power >= raw)
-    first = math.ceil(lo / step - 1e-9) * step
-    ticks = []
-    value = first
-    while value <= hi + 1e-9 * step:
-        ticks.append(round(value, 12))
-        value += step
-    return ticks
+    step = nice_step(lo, hi, count)
+    first, last = math.ceil(lo / step - 1e-9), math.floor(hi / step + 1e-9)
+    return [round(k * step, 12) for k in range(first, last + 1)]
+
+
+def nice_axis(lo: float, hi: float, count: int = 5) -> tuple[float, float, list[float]]:
+    """[lo, hi] widened to the enclosing multiples of its :func:`nice_step`, and the ticks at every step."""
+    if not (math.isfinite(lo) and math.isfinite(hi)) or hi <= lo:
+        return lo, hi, [lo]
+    step = nice_step(lo, hi, count)
+    first, last = math.floor(lo / step + 1e-9), math.ceil(hi / step - 1e-9)
+    return first * step, last * step, [round(k * step, 12) for k in range(first, last + 1)]
+
+
+def _decimals(step: float) -> int:
+    """Decimals that show a multiple of ``step`` exactly (2 for 0.05 or 0.02, 0 for 2000)."""
+    for digits in range(0, 13):
+        if abs(round(step, digits) - step) <= 1e-9 * abs(step):
+            return digits
+    return 12
+
+
+def _number(value: float, digits: int) -> str:
+    text = f"{value:,.{digits}f}"
+    return "0" if text.lstrip("-").strip("0.,") == "" else text
+
+
+def tick_labels(ticks: Sequence[float]) -> list[str]:
+    """Labels of linear-axis ticks with thousands separators and one number of decimals, as many as the spacing
+    needs: "0", "2,000", ..., "10,000"; "11.20", "11.25", "11.30" (never 1e+03 or 11.2 for 11.25)."""
+    if len(ticks) < 2:
+        return [value_label(t) for t in ticks]
+    step = min(abs(b - a) for a, b in zip(ticks, ticks[1:]))
+    return [_number(t, _decimals(step)) for t in ticks]
+
+
+def value_label(value: float) -> str:
+    """One round number as a label with as few decimals as show it exactly: "1,000", "0.0005", "2.5"."""
+    if value == 0 or not math.isfinite(value):
+        return "0" if value == 0 else str(value)
+    if abs(value) < 1e-6:
+        return f"{value:.0e}"
+    significant = f"{value:.6g}"  # the value to six significant digits, then its decimals
+    return _number(value, _decimals(float(significant)))
 
 
 def log_ticks(lo: float, hi: float) -> list[float]:
-    """Ticks of a log10 axis spanning [lo, hi] (log10 values) at 1, 2, 5 x 10^k (only 10^k over many decades)."""
+    """Ticks of a log10 axis spanning [lo, hi] (log10 values) at 1, 2, 5 x 10^k (only 10^k over many decades);
+    within less than a decade, round linear values (:func:`nice_ticks`) at their log10 positions."""
     marks = (1.0, 2.0, 5.0) if hi - lo < 3 else (1.0,)
     ticks = [k + math.log10(m) for k in range(math.floor(lo), math.ceil(hi) + 1) for m in marks]
     ticks = [t for t in ticks if lo - 1e-9 <= t <= hi + 1e-9]
-    return ticks if len(ticks) >= 2 else [lo, hi]
+    if len(ticks) >= 2:
+        return ticks
+    linear = [math.log10(v) for v in nice_ticks(10 ** lo, 10 ** hi, 4) if v > 0]
+    return linear if len(linear) >= 2 else [lo, hi]
 
 
-def _tick_text(value: float) -> str:
-    return f"{value:.3g}" if value != 0 else "0"
+#: A legend entry: (label, colour, SVG dash pattern; "" for a solid line).
+LegendEntry = tuple[str, str, str]
+
+
+def _legend_svg(entries: Sequence[LegendEntry], left: int, top: float, width: int) -> tuple[list[str], float]:
+    """Legend entries (a line sample and its label) flowed in rows from (left, top) within ``width``; returns the
+    SVG parts and the height they take."""
+    parts, x, y, row_height = [], float(left), top + 10, 14
+    for label, color, dash in entries:
+        span = 26 + 6.2 * len(label) + 12  # sample, label at about 6.2 px a character (10 px font), gap
+        if x > left and x + span > left + width:
+            x, y = float(left), y + row_height
+        dash_attr = f' stroke-dasharray="{dash}"' if dash else ""
+        parts.append(f'<line x1="{x:.1f}" x2="{x + 22:.1f}" y1="{y - 3:.1f}" y2="{y - 3:.1f}" stroke="{color}" '
+                     f'stroke-width="2"{dash_attr} class="legend-sample"/>'
+                     f'<text x="{x + 26:.1f}" y="{y:.1f}" font-size="10" fill="#222" class="legend">{_e(label)}'
+                     "</text>")
+        x += span
+    return parts, (y - top + 6 if entries else 0.0)
 
 
 def svg_chart(series: Mapping[str, Sequence[tuple[float, float]]], title: str, xlabel: str = "step",
               width: int = 380, height: int = 200, ylabel: str = "",
               styles: Mapping[str, tuple[str, str]] | None = None,
-              legend: Sequence[tuple[str, str]] | None = None, log_y: bool = False) -> str:
-    """Line chart of ``{name: [(x, y)]}`` as inline SVG: axes with round ticks and grid lines, axis labels, legend.
+              legend: Sequence[tuple[str, str] | LegendEntry] | None = None, log_y: bool = False) -> str:
+    """Line chart of ``{name: [(x, y)]}`` as inline SVG: axes with round ticks and grid lines, axis labels, and a
+    legend below the plot area (the SVG grows by its height beyond ``height``).
 
-    ``styles`` maps a series to (colour, SVG dash pattern); ``legend`` lists (label, colour) entries, by default one
-    per series. ``log_y`` plots log10(y) for positive values (losses spanning decades).
+    ``styles`` maps a series to (colour, SVG dash pattern); ``legend`` lists (label, colour[, dash]) entries, by
+    default one per series when there are several. Linear axes run from tick to tick (:func:`nice_ticks`); ``log_y``
+    plots log10(y) for positive values (losses spanning decades).
     """
     lines = {name: _thin(points) for name, points in series.items()}
     if log_y:
@@ -145,10 +260,18 @@ def svg_chart(series: Mapping[str, Sequence[tuple[float, float]]], title: str, x
     x0, x1 = min(xs), max(xs)
     y0, y1 = min(ys), max(ys)
     if x1 == x0:
-        x1 = x0 + 1
+        x0, x1 = x0 - 0.5, x0 + 0.5
     if y1 == y0:
         y0, y1 = y0 - 0.5, y1 + 0.5
-    left, right, top, bottom = 58, 10, 22, 36
+    # Linear axes end on round values, so the first and last tick sit at the plot's edges.
+    x0, x1, x_ticks = nice_axis(x0, x1)
+    if log_y:
+        y_ticks = log_ticks(y0, y1)
+        y_labels = [value_label(10 ** t) for t in y_ticks]
+    else:
+        y0, y1, y_ticks = nice_axis(y0, y1)
+        y_labels = tick_labels(y_ticks)
+    left, right, top, bottom = 58, 12, 22, 36
     pw, ph = width - left - right, height - top - bottom
 
     def px(x: float) -> float:
@@ -157,23 +280,28 @@ def svg_chart(series: Mapping[str, Sequence[tuple[float, float]]], title: str, x
     def py(y: float) -> float:
         return top + (1 - (y - y0) / (y1 - y0)) * ph
 
-    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" class="chart" '
-             f'data-title="{_e(title)}" data-series="{len(lines)}">',
+    entries: list[LegendEntry] = [(e[0], e[1], e[2] if len(e) > 2 else "") for e in legend] if legend is not None \
+        else [(name, *(styles or {}).get(name, (_COLORS[i % len(_COLORS)], ""))) for i, name in enumerate(lines)]
+    if legend is None and len(entries) < 2:
+        entries = []  # one line: the title names it
+    legend_parts, legend_height = _legend_svg(entries, left, height - 2, pw)
+    total = round(height + legend_height)
+    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{total}" '
+             f'viewBox="0 0 {width} {total}" class="chart" data-title="{_e(title)}" data-series="{len(lines)}">',
              f'<text x="{left}" y="14" font-size="12" font-weight="600">{_e(title)}</text>',
              f'<rect x="{left}" y="{top}" width="{pw}" height="{ph}" fill="#fafafa" stroke="#999"/>']
-    for value in log_ticks(y0, y1) if log_y else nice_ticks(y0, y1):
+    for value, label in zip(y_ticks, y_labels):
         y = py(value)
-        label = _tick_text(10 ** value) if log_y else _tick_text(value)
         parts.append(f'<line x1="{left}" x2="{left + pw}" y1="{y:.1f}" y2="{y:.1f}" stroke="#e4e4e4"/>'
                      f'<line x1="{left - 3}" x2="{left}" y1="{y:.1f}" y2="{y:.1f}" stroke="#666"/>'
                      f'<text x="{left - 5}" y="{y + 3:.1f}" font-size="10" text-anchor="end" class="ytick">'
-                     f'{label}</text>')
-    for value in nice_ticks(x0, x1):
+                     f'{_e(label)}</text>')
+    for value, label in zip(x_ticks, tick_labels(x_ticks)):
         x = px(value)
         parts.append(f'<line x1="{x:.1f}" x2="{x:.1f}" y1="{top + ph}" y2="{top + ph + 3}" stroke="#666"/>'
                      f'<text x="{x:.1f}" y="{top + ph + 13}" font-size="10" text-anchor="middle" class="xtick">'
-                     f'{_tick_text(value)}</text>')
-    parts.append(f'<text x="{left + pw / 2}" y="{height - 4}" font-size="10" text-anchor="middle">{_e(xlabel)}</text>')
+                     f'{_e(label)}</text>')
+    parts.append(f'<text x="{left + pw / 2}" y="{height - 8}" font-size="10" text-anchor="middle">{_e(xlabel)}</text>')
     if ylabel:
         parts.append(f'<text x="11" y="{top + ph / 2}" font-size="10" text-anchor="middle" '
                      f'transform="rotate(-90 11 {top + ph / 2})">{_e(ylabel + (" (log)" if log_y else ""))}</text>')
@@ -188,11 +316,7 @@ def svg_chart(series: Mapping[str, Sequence[tuple[float, float]]], title: str, x
             coords = " ".join(f"{px(x):.1f},{py(y):.1f}" for x, y in pts)
             parts.append(f'<polyline fill="none" stroke="{color}" stroke-width="1.5"{dash_attr} points="{coords}">'
                          f'<title>{_e(name)}</title></polyline>')
-    entries = list(legend) if legend is not None else [
-        (name, (styles or {}).get(name, (_COLORS[i % len(_COLORS)], ""))[0]) for i, name in enumerate(lines)]
-    for i, (label, color) in enumerate(entries):
-        parts.append(f'<text x="{left + pw - 4}" y="{top + 12 + 12 * i}" font-size="10" text-anchor="end" '
-                     f'fill="{color}" class="legend">{_e(label)}</text>')
+    parts += legend_parts
     parts.append("</svg>")
     return "".join(parts)
 
@@ -203,30 +327,61 @@ def _diff_class(diff: float | None) -> str:
     return "better" if diff < 0 else "worse" if diff > 0 else ""
 
 
-def _table_html(table: Table) -> str:
-    out = [f'<h3>{_e(table.title)}</h3>']
+def _rows_table_html(table: Table, rows: Sequence[Row], suffix: str = "") -> str:
+    """The given rows of ``table`` in the paper's layout (one HTML table per part, :func:`table_parts`)."""
+    out = []
     for part, (columns, runtime) in enumerate(table_parts(table)):
         datasets = list(dict.fromkeys(d for d, _ in columns))
         per = len(columns) // len(datasets)
-        out.append(f'<table class="num" id="table-{table.name}-{part}" data-table="{table.name}">')
+        out.append(f'<div class="wide"><table class="num" id="table-{table.name}-{part}{suffix}" '
+                   f'data-table="{table.name}" data-box="table-{table.name}-{part}{suffix}">')
         out.append("<tr><th>Dataset</th><th></th>" + "".join(
             f'<th colspan="{per}">{_e(DATASET_TITLES.get(d, d))}</th>' for d in datasets)
             + ("<th>Run time</th>" if runtime else "") + "</tr>")
         out.append("<tr><th>Metric</th><th>runs</th>" + "".join(f"<th>{_e(m)}</th>" for _, m in columns)
                    + ("<th>s / frame</th>" if runtime else "") + "</tr>")
         width = 2 + len(columns) + (1 if runtime else 0)
+        shown, section = {id(r) for r in rows}, None
         for row in table.rows:
-            if row.key in table.sections:
-                out.append(f'<tr class="section"><td colspan="{width}">{_e(table.sections[row.key])}</td></tr>')
+            section = table.sections.get(row.key, section)
+            if id(row) not in shown:
+                continue
+            if section is not None:  # the section's title before its first shown row
+                out.append(f'<tr class="section"><td colspan="{width}">{_e(section)}</td></tr>')
+                section = None
             out.append(_row_html(table, row, columns, runtime))
-        out.append("</table>")
-    out.append('<p class="small">Values in % of N. Rows: ours (mean over the finished runs, n = their number), '
-               'the paper, ours &minus; paper (green: better than the paper; all metrics are errors). Failed or '
-               'unfinished runs are counted in brackets and never averaged in. ours &minus; paper only for rows whose '
-               'runs record the paper&rsquo;s recipe (config.yaml <code>recipe.paper</code>); other rows name their '
-               'deviations instead.'
-               + (f' Run time: ours on the machine named (timing.json), the paper&rsquo;s on an {PAPER_MACHINE}.'
-                  if table.name == MAIN else "") + "</p>")
+        out.append("</table></div>")
+    return "\n".join(out)
+
+
+def _table_note(table: Table) -> str:
+    return ('<p class="small">Values in % of N. Rows: ours (mean over the finished runs, n = their number), '
+            'the paper, ours &minus; paper (green: better than the paper; all metrics are errors). Failed or '
+            'unfinished runs are counted in brackets and never averaged in. ours &minus; paper only for rows whose '
+            'runs record the paper&rsquo;s recipe (config.yaml <code>recipe.paper</code>); other rows name their '
+            'deviations instead.'
+            + (f' Run time: ours on the machine named (timing.json), the paper&rsquo;s on an {PAPER_MACHINE}.'
+               if table.name == MAIN else "") + "</p>")
+
+
+def _table_html(table: Table) -> str:
+    """A table with runs in full except its rows without runs, which are folded into a closed ``<details>``; a
+    table without any run (finished or not) folded whole, under a one-line summary of what it holds."""
+    with_runs = [row for row in table.rows if row.runs or row.not_finished]
+    empty = [row for row in table.rows if not (row.runs or row.not_finished)]
+    if not with_runs:
+        return (f'<details class="fold" data-fold="table" data-table="{table.name}" id="fold-{table.name}" '
+                f'data-box="fold-{table.name}"><summary>{_e(table.title)}: no runs in these folders, only the '
+                f'paper&rsquo;s numbers ({len(table.rows)} rows)</summary>'
+                + _rows_table_html(table, table.rows) + _table_note(table) + "</details>")
+    out = [f'<h3>{_e(table.title)}</h3>', _rows_table_html(table, with_runs)]
+    if empty:
+        names = ", ".join(row.title for row in empty)
+        out.append(f'<details class="fold" data-fold="rows" data-table="{table.name}" id="fold-{table.name}-rows" '
+                   f'data-box="fold-{table.name}-rows"><summary>{len(empty)} rows without runs, only the '
+                   f'paper&rsquo;s numbers: {_e(names)}</summary>'
+                   + _rows_table_html(table, empty, "-empty") + "</details>")
+    out.append(_table_note(table))
     return "\n".join(out)
 
 
@@ -261,7 +416,7 @@ def _row_html(table: Table, row: Row, columns: Sequence[tuple[str, str]], runtim
 
 
 def _runtime_html(runs: Sequence[RunRecord], paper: Mapping[tuple[str, str, str, str], float]) -> str:
-    rows = ['<table class="num" id="runtime"><tr><th>run</th><th>ours (s / frame)</th><th>frames timed</th>'
+    rows = ['<div class="wide"><table class="num" id="runtime"><tr><th>run</th><th>ours (s / frame)</th><th>frames timed</th>'
             '<th>iters</th><th>machine</th><th>paper (s / frame, ' + _e(PAPER_MACHINE) + ')</th></tr>']
     for run in runs:
         seconds = run.timing.get("seconds_per_frame_median")
@@ -272,7 +427,7 @@ def _runtime_html(runs: Sequence[RunRecord], paper: Mapping[tuple[str, str, str,
         rows.append(f"<tr><td>{_e(run.label)}</td><td>{seconds:.3f}</td><td>{_e(run.timing.get('frames_timed', '-'))}"
                     f"</td><td>{_e(run.timing.get('iters', '-'))}</td><td>{_e(run.timing.get('device', '?'))}</td>"
                     f"<td>{fmt(ref)}</td></tr>")
-    rows.append("</table>")
+    rows.append("</table></div>")
     return "\n".join(rows) if len(rows) > 2 else '<p class="small">No timing.json in any run.</p>'
 
 
@@ -282,13 +437,17 @@ def _qualitative_html(table: Table) -> str:
     if not columns:
         return f'<p class="small">{_e(table.title)}: no validation figures (vis/*.png) in the finished runs.</p>'
     datasets = list(dict.fromkeys(d for _, run in columns for d in run.images))
-    out = [f'<h3>Qualitative: {_e(table.title)}</h3>', f'<table class="qual" id="qual-{table.name}"><tr><th></th>'
+    # Columns share the page's width (never wider than the figures' display width): the row never overflows.
+    width = 90 + len(columns) * (QUAL_WIDTH + 8)
+    out = [f'<h3>Qualitative: {_e(table.title)}</h3>',
+           f'<table class="qual" id="qual-{table.name}" data-box="qual-{table.name}" '
+           f'style="width: min(100%, {width}px)"><tr><th style="width: 84px"></th>'
            + "".join(f"<th>{_e(row.title)}</th>" for row, _ in columns) + "</tr>"]
     for dataset in datasets:
         cells = []
         for row, run in columns:
             path = run.images.get(dataset)
-            uri = data_uri(path) if path is not None else None
+            uri = data_uri(path, QUAL_WIDTH * PIXEL_RATIO) if path is not None else None
             cells.append(f'<td><img src="{uri}" alt="{_e(row.title)} on {_e(dataset)}" data-row="{_e(row.key)}" '
                          f'data-dataset="{_e(dataset)}"><span>{_e(path.name)}</span></td>' if uri
                          else "<td>-</td>")
@@ -302,8 +461,8 @@ def _qualitative_html(table: Table) -> str:
 
 def _runs_html(runs: Sequence[RunRecord], run_groups: Mapping[str, int] | None = None) -> str:
     group_head = "<th>recipe group</th>" if run_groups else ""
-    out = ['<table class="num" id="runs"><tr><th>status</th><th>table</th>' + group_head
-           + '<th>run folder</th><th>variant</th><th>C</th><th>stage</th><th>seed</th><th>code</th><th>recipe</th>'
+    out = ['<div class="wide"><table class="num" id="runs" data-box="runs"><tr><th>status</th><th>table</th>'
+           + group_head + '<th>run folder</th><th>variant</th><th>C</th><th>stage</th><th>seed</th><th>code</th><th>recipe</th>'
            '<th>lineage (parent)</th><th>metrics from</th><th>wandb (group / job type / tags)</th><th>note</th></tr>']
     for run in runs:
         wb = run.wandb
@@ -315,13 +474,13 @@ def _runs_html(runs: Sequence[RunRecord], run_groups: Mapping[str, int] | None =
         out.append(f'<tr data-status="{_e(run.status)}" data-run="{_e(run.path)}">'
                    f'<td class="status-{_e(run.status)}">{_e(run.status)}</td><td>{_e(table_of(run) or "-")}</td>'
                    + (f'<td data-kind="group">{_e(run_groups.get(str(run.path), "-"))}</td>' if run_groups else "")
-                   + f"<td>{_e(run.path)}</td>"
+                   + f'<td class="path">{_e(run.path)}</td>'
                    f"<td>{_e(run.variant)}</td><td>{_e(run.base_channel)}</td><td>{_e(run.stage)}</td>"
                    f"<td>{_e(run.seed)}</td><td>{_e(run.code)}</td>"
                    f'<td data-kind="recipe">{_e(recipe)}</td><td>{_e(parent)}</td>'
                    f"<td>{_e(run.metrics_source or '-')}</td>"
-                   f"<td>{_e(wandb_text)}</td><td>{_e(run.reason)}</td></tr>")
-    out.append("</table>")
+                   f'<td>{_e(wandb_text)}</td><td class="path">{_e(run.reason)}</td></tr>')
+    out.append("</table></div>")
     return "\n".join(out)
 
 
@@ -338,6 +497,16 @@ def _curves_html(run: RunRecord) -> str:
 
 
 _VERDICT_CLASS = {"paper's direction": "better", "against the paper": "worse"}
+
+
+def std_text(std: float | None) -> str:
+    """A standard deviation with two decimals; a dash where there is none (a single run)."""
+    return "&ndash;" if std is None or not math.isfinite(std) else f"{std:.2f}"
+
+
+def summary_text(summary: Summary) -> str:
+    """``mean &plusmn; std (n=...)`` as HTML."""
+    return f"{summary.mean:.2f} &plusmn; {std_text(summary.std)} (n={summary.n})"
 _DASHES = ("", "5,3", "2,2", "8,3,2,3", "1,3")
 
 
@@ -347,7 +516,7 @@ def _finetune_html(effects: Mapping[int, Mapping[str, Mapping[str, FinetuneEffec
     if not effects:
         return ('<p class="small">No C of the main table has finished runs in both stages: no pretrain -&gt; '
                 'finetune comparison.</p>')
-    out = ['<table class="num stats" id="finetune-effect"><tr><th>C</th><th>dataset</th><th>metric</th>'
+    out = ['<div class="wide"><table class="num stats" id="finetune-effect"><tr><th>C</th><th>dataset</th><th>metric</th>'
            '<th>pretrained (parent)</th><th>fine-tuned (child)</th><th>finetune &minus; pretrain '
            f'[{LEVEL:.0%} interval]</th><th>verdict</th></tr>']
     for channels, per_dataset in sorted(effects.items()):
@@ -358,10 +527,9 @@ def _finetune_html(effects: Mapping[int, Mapping[str, Mapping[str, FinetuneEffec
                 out.append(
                     f'<tr data-kind="finetune" data-row="C{channels}" data-col="{_e(dataset)}/{_e(metric)}">'
                     f"<td>{channels}</td><td>{_e(DATASET_TITLES.get(dataset, dataset))}</td><td>{_e(metric)}</td>"
-                    f"<td>{e.pretrain.mean:.2f} &plusmn; {e.pretrain.std:.2f} (n={e.pretrain.n})</td>"
-                    f"<td>{e.finetune.mean:.2f} &plusmn; {e.finetune.std:.2f} (n={e.finetune.n})</td>"
+                    f"<td>{summary_text(e.pretrain)}</td><td>{summary_text(e.finetune)}</td>"
                     f"<td>{e.diff:+.2f} {interval}</td><td>{_e(e.verdict)}</td></tr>")
-    out.append("</table>")
+    out.append("</table></div>")
     return "".join(out)
 
 
@@ -376,7 +544,7 @@ def _stats_html(stats: AblationStats) -> str:
     for dataset in datasets:
         metrics = [m for m in METRICS if any(m in per.get(dataset, {}) for per in stats.summaries.values())]
         out.append(f"<h3>{_e(DATASET_TITLES.get(dataset, dataset))}</h3>")
-        out.append(f'<table class="num stats" id="stats-{_e(dataset)}"><tr><th>variant</th>'
+        out.append(f'<div class="wide"><table class="num stats" id="stats-{_e(dataset)}"><tr><th>variant</th>'
                    + "".join(f"<th>{_e(m)}</th>" for m in metrics) + "</tr>")
         for variant, title in titles.items():
             cells = []
@@ -385,7 +553,7 @@ def _stats_html(stats: AblationStats) -> str:
                 if summary is None:
                     cells.append("<td>-</td>")
                     continue
-                lines = [f"{summary.mean:.2f} &plusmn; {summary.std:.2f} (n={summary.n})"]
+                lines = [summary_text(summary)]
                 diff = stats.differences.get(variant, {}).get(dataset, {}).get(metric)
                 cls = ""
                 if diff is not None:
@@ -413,7 +581,7 @@ def _stats_html(stats: AblationStats) -> str:
             text = f"&tau; = {tau:+.2f} ({n} rows)" if tau is not None else (f"- ({n} rows)" if n else "no paper value")
             tau_cells.append(f'<td data-table="stats" data-row="tau" data-kind="tau" data-col="{_e(dataset)}/'
                              f'{_e(metric)}">{text}</td>')
-        out.append(f"<tr><td>Kendall&rsquo;s &tau; vs the paper</td>{''.join(tau_cells)}</tr></table>")
+        out.append(f"<tr><td>Kendall&rsquo;s &tau; vs the paper</td>{''.join(tau_cells)}</tr></table></div>")
     out.append(f'<p class="small">Per variant: mean &plusmn; sample standard deviation over seeds (n = seeds). '
                f'&Delta; = variant &minus; full model with its {LEVEL:.0%} Welch interval over the two groups of '
                f'seeds, and the paper&rsquo;s &Delta;. Verdict: the interval excludes 0 on the paper&rsquo;s side '
@@ -424,7 +592,7 @@ def _stats_html(stats: AblationStats) -> str:
 
 def mean_interval(summary: Summary, level: float = LEVEL) -> tuple[float, float] | None:
     """The t interval of a variant's mean over its seeds, or None for a single seed."""
-    if summary.n < 2:
+    if summary.n < 2 or summary.std is None:
         return None
     half = t_quantile(0.5 + level / 2.0, summary.n - 1) * summary.std / math.sqrt(summary.n)
     return summary.mean - half, summary.mean + half
@@ -453,15 +621,16 @@ def svg_bars(bars: Sequence[tuple[str, Summary, str]], title: str, ylabel: str, 
         return top + (1 - (y - y0) / (y1 - y0)) * ph
 
     slot = pw / len(bars)
-    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" class="chart bars" '
+    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
+             f'viewBox="0 0 {width} {height}" class="chart bars" '
              f'data-title="{_e(title)}" data-series="{len(bars)}">',
              f'<text x="{left}" y="14" font-size="12" font-weight="600">{_e(title)}</text>',
              f'<rect x="{left}" y="{top}" width="{pw}" height="{ph}" fill="#fafafa" stroke="#999"/>']
-    for value in ticks:
+    for value, label in zip(ticks, tick_labels(ticks)):
         y = py(value)
         parts.append(f'<line x1="{left}" x2="{left + pw}" y1="{y:.1f}" y2="{y:.1f}" stroke="#e4e4e4"/>'
                      f'<text x="{left - 5}" y="{y + 3:.1f}" font-size="10" text-anchor="end" class="ytick">'
-                     f'{_tick_text(value)}</text>')
+                     f'{_e(label)}</text>')
     parts.append(f'<text x="11" y="{top + ph / 2}" font-size="10" text-anchor="middle" '
                  f'transform="rotate(-90 11 {top + ph / 2})">{_e(ylabel)}</text>')
     for i, ((label, summary, color), interval) in enumerate(zip(bars, intervals)):
@@ -531,7 +700,9 @@ def _overlay_html(runs: Sequence[RunRecord]) -> str:
         {r.variant for r in chosen} - set(order))
     colors = {v: _COLORS[i % len(_COLORS)] for i, v in enumerate(variants)}
     seeds = list(dict.fromkeys(str(r.seed) for r in chosen))
-    legend = [(dict(VARIANTS).get(v, v), colors[v]) for v in variants]
+    # Colours name the variants, dash patterns the seeds: both in the legend below each plot.
+    legend = [(dict(VARIANTS).get(v, v), colors[v], "") for v in variants] + [
+        (f"seed {s}", "#555", _DASHES[i % len(_DASHES)]) for i, s in enumerate(seeds)]
     charts = []
     specs = [("train loss", "train/loss", "loss", True), ("validation MAE", "val/MAE", "MAE (% of N)", False)]
     lr_keys = sorted({k for r in chosen for k in r.curves if k.startswith("lr-")})
@@ -547,21 +718,176 @@ def _overlay_html(runs: Sequence[RunRecord]) -> str:
         if chart:
             charts.append(f'<figure data-curve="{_e(key)}">{chart}</figure>')
     return ('<div class="curves" id="overlay">' + "".join(charts) + "</div>"
-            + f'<p class="small">One colour per variant, one dash pattern per seed (seeds in order: '
-            + _e(", ".join(seeds)) + "). Hover a line for its run.</p>")
+            + '<p class="small">One colour per variant, one dash pattern per seed (both in the legend under each '
+              "plot). Hover a line for its run.</p>")
+
+
+def _status_html(runs: Sequence[RunRecord], unreadable: Sequence[tuple[str, str]]) -> str:
+    """The study's status from its run records: how many finished, failed, are unfinished (or untested), whether
+    the study is complete, and the runs that are not finished with why (folded)."""
+    counts: dict[str, int] = {}
+    for run in runs:
+        counts[run.status] = counts.get(run.status, 0) + 1
+    order = [FINISHED, FAILED, UNFINISHED, UNTESTED, *sorted(set(counts) - {FINISHED, FAILED, UNFINISHED, UNTESTED})]
+    finished = counts.get(FINISHED, 0)
+    rest = [f'<span class="status-{_e(s)}" data-count="{_e(s)}">{counts[s]} {_e(s)}</span>'
+            for s in order[1:] if counts.get(s)]
+    if unreadable:
+        rest.append(f'<span class="status-failed" data-count="unreadable">{len(unreadable)} unreadable</span>')
+    complete = finished == len(runs) and not unreadable
+    line = (f'<strong>Status:</strong> <span class="status-finished" data-count="{FINISHED}">{finished} of '
+            f'{len(runs)} runs finished</span>' + (", " + ", ".join(rest) if rest else "")
+            + (" &mdash; complete." if complete else " &mdash; not complete."))
+    out = [f'<section id="status" data-box="status" data-complete="{str(complete).lower()}"><p>{line}</p>']
+    pending = [r for r in runs if not r.finished]
+    if pending:
+        items = "".join(f'<li><span class="status-{_e(r.status)}">{_e(r.status)}</span>: {_e(r.label)} '
+                        f'<span class="small">{_e(r.path)}: {_e(r.reason)}</span></li>' for r in pending)
+        out.append(f'<details class="fold" data-fold="pending"><summary>{len(pending)} runs not finished: which '
+                   f'and why</summary><ul class="small">{items}</ul></details>')
+    out.append("</section>")
+    return "".join(out)
+
+
+def headline_dataset(stats: AblationStats, runs: Sequence[RunRecord]) -> str | None:
+    """The verdicts' test set: the first of ``data.test_sets`` of the finished ablation runs that has a
+    difference, else the first test set with one (None without any difference)."""
+    candidates = list(dict.fromkeys(d for per in stats.differences.values() for d in per))
+    for run in runs:
+        if run.finished and table_of(run) == ABLATION:
+            sets = (run.config.get("data") or {}).get("test_sets") or []
+            if sets and str(sets[0]) in candidates:
+                return str(sets[0])
+    return candidates[0] if candidates else None
+
+
+def _p_text(p: object) -> str:
+    if not isinstance(p, (int, float)) or not math.isfinite(p):
+        return "&ndash;"
+    return "&lt; 0.001" if p < 0.001 else f"{p:.3f}"
+
+
+def _seeds_needed_text(value: object) -> str:
+    """Seeds per arm that the observed spread implies; a dash where none is given (resolved, or no spread)."""
+    if value is None:
+        return "&ndash;"
+    if isinstance(value, (int, float)):
+        return "&infin;" if not math.isfinite(value) else str(math.ceil(value))
+    return _e(value)
+
+
+def _interval_text(low: float | None, high: float | None) -> str:
+    return f"[{low:+.2f}, {high:+.2f}]" if low is not None and high is not None else "none (n &lt; 2)"
+
+
+def _verdict_td(kind: str, variant: str, col: str, text: str | None) -> str:
+    cls = _VERDICT_CLASS.get(text or "", "")
+    return (f'<td data-table="verdicts" data-row="{_e(variant)}" data-kind="{kind}" data-col="{_e(col)}" '
+            f'class="verdict{" " + cls if cls else ""}">{_e(text) if text else "&ndash;"}</td>')
+
+
+def _ablation_verdicts(stats: AblationStats, runs: Sequence[RunRecord]) -> str:
+    """Per ablation variant on the headline metric: variant - full with its interval, p, the verdict, the Holm
+    verdict, seeds done and seeds needed (the last three columns only where the statistics give them)."""
+    dataset = headline_dataset(stats, runs)
+    if dataset is None:
+        return ""
+    present = [m for m in METRICS if any(m in per.get(dataset, {}) for per in stats.differences.values())]
+    metric = HEADLINE_METRIC if HEADLINE_METRIC in present else present[0]
+    col = f"{dataset}/{metric}"
+    titles = dict(VARIANTS)
+    found = [(v, per[dataset][metric]) for v, per in stats.differences.items() if metric in per.get(dataset, {})]
+    has_p = any(getattr(d, "p_value", None) is not None for _, d in found)
+    has_holm = any(getattr(d, "verdict_holm", None) is not None for _, d in found)
+    has_needed = any(getattr(d, "seeds_needed", None) is not None for _, d in found)
+    name = f"{DATASET_TITLES.get(dataset, dataset)} {metric}"
+    head = (f"<tr><th>variant</th><th>&Delta; {_e(name)}<br>(variant &minus; full)</th>"
+            f"<th>{LEVEL:.0%} interval</th>" + ("<th>p</th>" if has_p else "") + '<th class="verdict">verdict</th>'
+            + ('<th class="verdict">verdict, Holm-corrected</th>' if has_holm else "") + "<th>seeds<br>(variant / full)</th>"
+            + ("<th>seeds needed<br>(per arm)</th>" if has_needed else "") + "</tr>")
+    full = stats.summaries.get(FULL, {}).get(dataset, {}).get(metric)
+    rows = []
+    for variant, d in found:
+        mine = stats.summaries.get(variant, {}).get(dataset, {}).get(metric)
+        cell = f'data-table="verdicts" data-row="{_e(variant)}" data-col="{_e(col)}"'
+        rows.append(
+            f'<tr><td>{_e(titles.get(variant, variant))}</td><td {cell} data-kind="diff">{d.diff:+.2f}</td>'
+            f'<td {cell} data-kind="interval">{_interval_text(d.low, d.high)}</td>'
+            + (f'<td {cell} data-kind="p">{_p_text(getattr(d, "p_value", None))}</td>' if has_p else "")
+            + _verdict_td("verdict", variant, col, d.verdict)
+            + (_verdict_td("holm", variant, col, getattr(d, "verdict_holm", None)) if has_holm else "")
+            + f'<td {cell} data-kind="seeds">{mine.n if mine else 0} / {full.n if full else 0}</td>'
+            + (f'<td {cell} data-kind="needed">{_seeds_needed_text(getattr(d, "seeds_needed", None))}</td>'
+               if has_needed else "") + "</tr>")
+    constant = stats.constant.get(dataset, {}).get(metric)
+    note = (f"full model {summary_text(full)}" if full is not None else "")
+    note += (f"; constant predictor {fmt(constant)} on the same test frames" if constant is not None else "")
+    return (f"<h3>Ablation: each variant against the full model on {_e(name)}</h3>"
+            f'<div class="wide"><table class="num verdicts" id="verdicts-ablation" data-box="verdicts-table">'
+            f"{head}{''.join(rows)}</table></div>"
+            f'<p class="small">{note}. Verdict: whether the {LEVEL:.0%} interval of the difference excludes 0 on the '
+            f"paper&rsquo;s side, on the other, or not at all. Every test set and metric: "
+            f'<a href="#ablation-stats">the ablation&rsquo;s statistics</a>.</p>')
+
+
+def _finetune_verdicts(effects: Mapping[int, Mapping[str, Mapping[str, FinetuneEffect]]]) -> str:
+    """Per C and fine-tuning set: finetune - pretrain on the headline metric with its interval and verdict."""
+    rows = []
+    for channels, per_dataset in sorted(effects.items()):
+        for dataset, per_metric in per_dataset.items():
+            e = per_metric.get(HEADLINE_METRIC)
+            if e is None:
+                continue
+            rows.append(f'<tr data-kind="finetune-verdict" data-row="C{channels}" data-col="{_e(dataset)}">'
+                        f"<td>C = {channels}</td><td>{_e(DATASET_TITLES.get(dataset, dataset))}</td>"
+                        f"<td>{e.diff:+.2f}</td><td>{_interval_text(e.low, e.high)}</td>"
+                        f'<td class="verdict">{_e(e.verdict)}</td><td>{e.pretrain.n} / {e.finetune.n}</td></tr>')
+    if not rows:
+        return ""
+    return (f"<h3>Fine-tuning: finetune against pretrain on {HEADLINE_METRIC}</h3>"
+            '<div class="wide"><table class="num verdicts" id="verdicts-finetune" data-box="verdicts-finetune">'
+            f"<tr><th>C</th><th>test set</th><th>&Delta; {HEADLINE_METRIC}<br>(finetune &minus; pretrain)</th>"
+            f'<th>{LEVEL:.0%} interval</th><th class="verdict">verdict</th><th>seeds<br>(pretrain / finetune)</th></tr>'
+            + "".join(rows) + "</table></div>")
+
+
+def _verdicts_html(groups: Sequence[tuple[str, Sequence[RunRecord], AblationStats | None,
+                                          Mapping[int, Mapping[str, Mapping[str, FinetuneEffect]]] | None]]) -> str:
+    """The verdicts of each recipe group (title, runs, stats, finetune effects): the ablation's, then
+    fine-tuning's."""
+    out = ['<section id="verdicts" data-box="verdicts"><h2>Verdicts</h2>']
+    for title, runs, stats, finetune in groups:
+        found = [part for part in (_ablation_verdicts(stats, runs) if stats is not None else "",
+                                   _finetune_verdicts(finetune) if finetune else "") if part]
+        if len(groups) > 1:
+            out.append(f"<h3>{_e(title)}</h3>")
+        out += found or ['<p class="small">No verdicts yet: no finished ablation runs of a variant beside the full '
+                         "model, and no C with finished runs of both stages.</p>"]
+    out.append("</section>")
+    return "".join(out)
+
+
+def _sanity_text(flag: object) -> str:
+    for name in ("message", "text"):
+        text = getattr(flag, name, None)
+        if isinstance(text, str):
+            return text
+    return str(flag)
 
 
 def _unreadable_html(unreadable: Sequence[tuple[str, str]]) -> str:
     rows = "".join(f'<tr data-unreadable="{_e(path)}"><td>{_e(path)}</td><td>{_e(why)}</td></tr>'
                    for path, why in unreadable)
-    return f'<table class="num" id="unreadable"><tr><th>folder</th><th>why it is in no table</th></tr>{rows}</table>'
+    return (f'<div class="wide"><table class="num" id="unreadable"><tr><th>folder</th><th>why it is in no table</th>'
+            f"</tr>{rows}</table></div>")
 
 
 def _group_parts(runs: Sequence[RunRecord], tables: Sequence[Table], stats: AblationStats | None,
                  finetune: Mapping[int, Mapping[str, Mapping[str, FinetuneEffect]]] | None) -> list[str]:
     parts = ["<h2>Tables</h2>", *(_table_html(t) for t in tables)]
     if stats is not None:
-        parts += ["<h2>Ablation: what was resolved</h2>", _stats_html(stats), _bars_html(stats),
+        parts += ['<h2 id="ablation-stats">Ablation: every test set and metric</h2>', _stats_html(stats),
+                  _bars_html(stats),
                   "<h2>Ablation: learning curves</h2>", _overlay_html(runs)]
     if finetune is not None:
         parts += ["<h2>Pretrain -&gt; finetune: what fine-tuning changed</h2>", _finetune_html(finetune)]
@@ -581,21 +907,25 @@ def render_html(runs: Sequence[RunRecord], tables: Sequence[Table], paper: Mappi
     section (``<section data-group>``) and ``tables`` / ``stats`` / ``finetune`` are unused. ``warnings``: the
     report's own; ``unreadable``: (folder, why); ``run_groups``: run folder -> its group's number.
     """
-    counts: dict[str, int] = {}
-    for run in runs:
-        counts[run.status] = counts.get(run.status, 0) + 1
     several = len(groups) > 1
     all_tables = [t for g in groups for t in g[2]] if several else list(tables)
     all_stats = [g[3] for g in groups if g[3] is not None] if several else ([stats] if stats is not None else [])
     found = [*warnings, *(w for t in all_tables for w in t.warnings), *(w for s in all_stats for w in s.warnings)]
-    parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">', f"<title>{_e(title)}</title>",
+    # Runs or rows not better than the constant predictor, where the statistics flag them.
+    sanity = [_sanity_text(f) for s in all_stats for f in (getattr(s, "sanity", None) or [])]
+    verdict_groups = ([(g[0], g[1], g[3], g[4]) for g in groups] if several
+                      else [(title, runs, stats, finetune)])
+    parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
+             '<meta name="viewport" content="width=device-width, initial-scale=1">', f"<title>{_e(title)}</title>",
              f"<style>{_CSS}</style>", f"<script>{_SCRIPT}</script>", "</head>",
              f'<body data-runs="{len(runs)}" data-groups="{max(1, len(groups))}">', f"<h1>{_e(title)}</h1>",
-             f'<p class="small">Generated {datetime.now():%Y-%m-%d %H:%M} from {_e(", ".join(inputs))}. '
-             f"{len(runs)} run folders: " + _e(", ".join(f"{n} {s}" for s, n in sorted(counts.items()))) + "</p>"]
-    if found:
-        parts.append('<h2>Warnings</h2><div id="warnings">' + "".join(f'<div class="warn">{_e(w)}</div>'
-                                                                       for w in found) + "</div>")
+             _status_html(runs, unreadable), _verdicts_html(verdict_groups),
+             f'<p class="small">Generated {datetime.now():%Y-%m-%d %H:%M} from {_e(", ".join(inputs))}.</p>']
+    if found or sanity:
+        parts.append('<h2>Warnings</h2><div id="warnings">'
+                     + "".join(f'<div class="sanity">not better than the constant predictor: {_e(t)}</div>'
+                               for t in sanity)
+                     + "".join(f'<div class="warn">{_e(w)}</div>' for w in found) + "</div>")
     if unreadable:
         parts += ["<h2>Unreadable run folders</h2>", _unreadable_html(unreadable)]
     if several:
