@@ -1,10 +1,12 @@
-"""The HTML dashboard as headless Chromium renders it: cells with the numbers, every image decoded, a non-blank page.
+"""The HTML dashboard as headless Chromium renders it: cells with the numbers, every image decoded, a non-blank page,
+a first screen (1280 x 800) that shows the status and the verdicts, and nothing wider than the window.
 
 Needs /usr/bin/chromium (Debian: ``apt-get install -y chromium``); run with ``pytest -m browser``.
 """
 
 from __future__ import annotations
 
+import json
 import subprocess
 from html.parser import HTMLParser
 from pathlib import Path
@@ -13,7 +15,7 @@ import pytest
 
 from romnistereo.report.cli import build_report
 
-from test_report import make_ablation, make_main
+from test_report import make_ablation, make_main, make_run
 
 pytestmark = pytest.mark.browser
 
@@ -122,3 +124,50 @@ def test_statistics_and_overlaid_curves_render(tmp_path: Path) -> None:
     assert stats.startswith("4.00 ± 2.00 (n=3)") and stats.endswith("against the paper"), stats
     assert dom.cell("stats", "tau", "tau", "omnithings/>1") == "τ = +0.40 (5 rows)"
     assert dom.cell("ablation", "interleaving", "deviations", "deviations") == "synthetic data; 2 epochs instead of 30"
+
+
+def _layout(proc: subprocess.CompletedProcess[str]) -> tuple[_Cells, dict]:
+    """The dumped DOM's cells and the layout its script measured after load (viewport, widths, page boxes)."""
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    dom = _Cells()
+    dom.feed(proc.stdout)
+    assert dom.body.get("data-rendered") == "true", dom.body
+    return dom, json.loads(dom.body["data-layout"])
+
+
+def test_first_screen_shows_status_and_verdicts(tmp_path: Path) -> None:
+    from test_report_stats import make_seeds
+
+    root = make_seeds(tmp_path / "runs")  # an ablation only: Table IV has no runs
+    make_run(root, "ablation/multirun/t/late", "full", seed=3, epochs_done=1)  # unfinished
+    build_report([root], tmp_path / "report")
+    dom, layout = _layout(chromium(tmp_path / "report" / "index.html", tmp_path / "profile",
+                                   "--window-size=1280,800", "--dump-dom"))
+    width, height = layout["viewport"]
+    assert width == 1280 and 600 <= height <= 800, layout["viewport"]
+    boxes = layout["boxes"]
+    # The status and the whole verdict table lie within the first screen.
+    assert 0 < boxes["status"]["height"] and boxes["status"]["bottom"] <= height, boxes["status"]
+    assert 0 < boxes["verdicts-table"]["height"] and boxes["verdicts-table"]["bottom"] <= height, boxes
+    assert dom.cell("verdicts", "all_weighting", "verdict", "omnithings/MAE") == "not resolved"
+    assert dom.cell("verdicts", "interleaving", "diff", "omnithings/MAE") == "+1.00"
+    assert dom.cell("verdicts", "interleaving", "seeds", "omnithings/MAE") == "3 / 3"
+    # Table IV is folded to its one-line summary and its table hidden; Table III is shown.
+    assert 0 < boxes["fold-main"]["height"] < 40 and boxes["fold-main"]["visible"], boxes["fold-main"]
+    assert not boxes["table-main-0"]["visible"] and not boxes["table-main-1"]["visible"]
+    assert boxes["table-ablation-0"]["visible"] and boxes["table-ablation-0"]["height"] > 100
+    assert layout["scrollWidth"] <= layout["clientWidth"], layout
+
+
+def test_wide_tables_and_figures_stay_within_the_window(dashboard: Path, tmp_path: Path) -> None:
+    dom, layout = _layout(chromium(dashboard, tmp_path / "profile", "--window-size=1280,800", "--dump-dom"))
+    # No horizontal scrolling of the document (the widest tables scroll inside their own box).
+    assert layout["scrollWidth"] <= layout["clientWidth"] <= 1280, layout
+    boxes = layout["boxes"]
+    qual = boxes["qual-ablation"]
+    assert qual["height"] > 0 and qual["right"] <= layout["clientWidth"], qual
+    assert boxes["runs"]["height"] > 0
+    # The main table's rows without runs are folded under the rows with runs.
+    assert boxes["table-main-0"]["visible"] and not boxes["table-main-0-empty"]["visible"]
+    assert 0 < boxes["fold-main-rows"]["height"] < 40
+    assert boxes["status"]["bottom"] <= layout["viewport"][1]

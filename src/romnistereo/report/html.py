@@ -86,7 +86,8 @@ table.qual img { width: 100%; max-width: 300px; height: auto; display: block; ma
 
 # Sets data-images-loaded="<ok>/<total>" on <body> once every image reports a decoded size,
 # data-charts-drawn="<ok>/<total>" for the SVG charts laid out with a size and lines, and data-layout (JSON: the
-# viewport, the document's scroll width, the page boxes of the elements marked data-box) for the browser test;
+# viewport, the document's scroll width, the page boxes of the elements marked data-box and whether they show) for
+# the browser test;
 # a failed image counts as not ok.
 _SCRIPT = """
 window.addEventListener('load', function () {
@@ -102,8 +103,10 @@ window.addEventListener('load', function () {
   var boxes = {};
   document.querySelectorAll('[data-box]').forEach(function (el) {
     var b = el.getBoundingClientRect();
+    // checkVisibility: false inside a closed <details>, whose content keeps a layout size in Chromium.
     boxes[el.getAttribute('data-box')] = {top: b.top + window.scrollY, bottom: b.bottom + window.scrollY,
-                                         left: b.left, right: b.right, height: b.height};
+                                         left: b.left, right: b.right, height: b.height,
+                                         visible: el.checkVisibility ? el.checkVisibility() : b.height > 0};
   });
   document.body.setAttribute('data-layout', JSON.stringify({
     viewport: [window.innerWidth, window.innerHeight], scrollWidth: document.documentElement.scrollWidth,
@@ -780,12 +783,6 @@ def _interval_text(low: float | None, high: float | None) -> str:
     return f"[{low:+.2f}, {high:+.2f}]" if low is not None and high is not None else "none (n &lt; 2)"
 
 
-def _verdict_td(kind: str, variant: str, col: str, text: str | None) -> str:
-    cls = _VERDICT_CLASS.get(text or "", "")
-    return (f'<td data-table="verdicts" data-row="{_e(variant)}" data-kind="{kind}" data-col="{_e(col)}" '
-            f'class="verdict{" " + cls if cls else ""}">{_e(text) if text else "&ndash;"}</td>')
-
-
 def _ablation_verdicts(stats: AblationStats, runs: Sequence[RunRecord]) -> str:
     """Per ablation variant on the headline metric: variant - full with its interval, p, the verdict, the Holm
     verdict, seeds done and seeds needed (the last three columns only where the statistics give them)."""
@@ -809,16 +806,23 @@ def _ablation_verdicts(stats: AblationStats, runs: Sequence[RunRecord]) -> str:
     rows = []
     for variant, d in found:
         mine = stats.summaries.get(variant, {}).get(dataset, {}).get(metric)
-        cell = f'data-table="verdicts" data-row="{_e(variant)}" data-col="{_e(col)}"'
+
+        def td(kind: str, text: str, cls: str = "", variant: str = variant) -> str:
+            return (f'<td data-table="verdicts" data-row="{_e(variant)}" data-kind="{kind}" data-col="{_e(col)}"'
+                    + (f' class="{cls}"' if cls else "") + f">{text}</td>")
+
+        def verdict_td(kind: str, text: str | None) -> str:
+            cls = " ".join(c for c in ("verdict", _VERDICT_CLASS.get(text or "", "")) if c)
+            return td(kind, _e(text) if text else "&ndash;", cls)
+
         rows.append(
-            f'<tr><td>{_e(titles.get(variant, variant))}</td><td {cell} data-kind="diff">{d.diff:+.2f}</td>'
-            f'<td {cell} data-kind="interval">{_interval_text(d.low, d.high)}</td>'
-            + (f'<td {cell} data-kind="p">{_p_text(getattr(d, "p_value", None))}</td>' if has_p else "")
-            + _verdict_td("verdict", variant, col, d.verdict)
-            + (_verdict_td("holm", variant, col, getattr(d, "verdict_holm", None)) if has_holm else "")
-            + f'<td {cell} data-kind="seeds">{mine.n if mine else 0} / {full.n if full else 0}</td>'
-            + (f'<td {cell} data-kind="needed">{_seeds_needed_text(getattr(d, "seeds_needed", None))}</td>'
-               if has_needed else "") + "</tr>")
+            f"<tr><td>{_e(titles.get(variant, variant))}</td>" + td("diff", f"{d.diff:+.2f}")
+            + td("interval", _interval_text(d.low, d.high))
+            + (td("p", _p_text(getattr(d, "p_value", None))) if has_p else "")
+            + verdict_td("verdict", d.verdict)
+            + (verdict_td("holm", getattr(d, "verdict_holm", None)) if has_holm else "")
+            + td("seeds", f"{mine.n if mine else 0} / {full.n if full else 0}")
+            + (td("needed", _seeds_needed_text(getattr(d, "seeds_needed", None))) if has_needed else "") + "</tr>")
     constant = stats.constant.get(dataset, {}).get(metric)
     note = (f"full model {summary_text(full)}" if full is not None else "")
     note += (f"; constant predictor {fmt(constant)} on the same test frames" if constant is not None else "")
