@@ -70,7 +70,8 @@ tr.section td { background: #eee; font-style: italic; text-align: left; }
 .status-finished { color: #137333; } .status-failed { color: #b3261e; font-weight: 600; }
 .status-unfinished, .status-untested { color: #a15c00; font-weight: 600; }
 #status { font-size: 15px; margin: .4em 0; } #status p { margin: .2em 0; }
-#verdicts h2 { margin-top: .6em; } #verdicts h3 { font-size: 1em; margin: .6em 0 0; } table.verdicts { font-size: 13px; }
+#verdicts h2 { margin-top: .6em; } #verdicts h3 { font-size: 1em; margin: .6em 0 0; }
+table.verdicts { font-size: 13px; }
 table.verdicts td.verdict, table.verdicts th.verdict { text-align: left; }
 .warn { background: #fff4e5; border-left: 4px solid #f0a020; padding: .4em .8em; margin: .3em 0; }
 .sanity { background: #fdecea; border-left: 4px solid #b3261e; padding: .4em .8em; margin: .3em 0; }
@@ -419,7 +420,8 @@ def _row_html(table: Table, row: Row, columns: Sequence[tuple[str, str]], runtim
 
 
 def _runtime_html(runs: Sequence[RunRecord], paper: Mapping[tuple[str, str, str, str], float]) -> str:
-    rows = ['<div class="wide"><table class="num" id="runtime"><tr><th>run</th><th>ours (s / frame)</th><th>frames timed</th>'
+    rows = ['<div class="wide"><table class="num" id="runtime"><tr><th>run</th><th>ours (s / frame)</th>'
+            '<th>frames timed</th>'
             '<th>iters</th><th>machine</th><th>paper (s / frame, ' + _e(PAPER_MACHINE) + ')</th></tr>']
     for run in runs:
         seconds = run.timing.get("seconds_per_frame_median")
@@ -465,7 +467,8 @@ def _qualitative_html(table: Table) -> str:
 def _runs_html(runs: Sequence[RunRecord], run_groups: Mapping[str, int] | None = None) -> str:
     group_head = "<th>recipe group</th>" if run_groups else ""
     out = ['<div class="wide"><table class="num" id="runs" data-box="runs"><tr><th>status</th><th>table</th>'
-           + group_head + '<th>run folder</th><th>variant</th><th>C</th><th>stage</th><th>seed</th><th>code</th><th>recipe</th>'
+           + group_head + '<th>run folder</th><th>variant</th><th>C</th><th>stage</th><th>seed</th><th>code</th>'
+           '<th>recipe</th>'
            '<th>lineage (parent)</th><th>metrics from</th><th>wandb (group / job type / tags)</th><th>note</th></tr>']
     for run in runs:
         wb = run.wandb
@@ -519,7 +522,8 @@ def _finetune_html(effects: Mapping[int, Mapping[str, Mapping[str, FinetuneEffec
     if not effects:
         return ('<p class="small">No C of the main table has finished runs in both stages: no pretrain -&gt; '
                 'finetune comparison.</p>')
-    out = ['<div class="wide"><table class="num stats" id="finetune-effect"><tr><th>C</th><th>dataset</th><th>metric</th>'
+    out = ['<div class="wide"><table class="num stats" id="finetune-effect"><tr><th>C</th><th>dataset</th>'
+           '<th>metric</th>'
            '<th>pretrained (parent)</th><th>fine-tuned (child)</th><th>finetune &minus; pretrain '
            f'[{LEVEL:.0%} interval]</th><th>verdict</th></tr>']
     for channels, per_dataset in sorted(effects.items()):
@@ -783,7 +787,7 @@ def _interval_text(low: float | None, high: float | None) -> str:
     return f"[{low:+.2f}, {high:+.2f}]" if low is not None and high is not None else "none (n &lt; 2)"
 
 
-def _ablation_verdicts(stats: AblationStats, runs: Sequence[RunRecord]) -> str:
+def _ablation_verdicts(stats: AblationStats, runs: Sequence[RunRecord], suffix: str = "") -> str:
     """Per ablation variant on the headline metric: variant - full with its interval, p, the verdict, the Holm
     verdict, seeds done and seeds needed (the last three columns only where the statistics give them)."""
     dataset = headline_dataset(stats, runs)
@@ -800,7 +804,8 @@ def _ablation_verdicts(stats: AblationStats, runs: Sequence[RunRecord]) -> str:
     name = f"{DATASET_TITLES.get(dataset, dataset)} {metric}"
     head = (f"<tr><th>variant</th><th>&Delta; {_e(name)}<br>(variant &minus; full)</th>"
             f"<th>{LEVEL:.0%} interval</th>" + ("<th>p</th>" if has_p else "") + '<th class="verdict">verdict</th>'
-            + ('<th class="verdict">verdict, Holm-corrected</th>' if has_holm else "") + "<th>seeds<br>(variant / full)</th>"
+            + ('<th class="verdict">verdict, Holm-corrected</th>' if has_holm else "")
+            + "<th>seeds<br>(variant / full)</th>"
             + ("<th>seeds needed<br>(per arm)</th>" if has_needed else "") + "</tr>")
     full = stats.summaries.get(FULL, {}).get(dataset, {}).get(metric)
     rows = []
@@ -827,14 +832,15 @@ def _ablation_verdicts(stats: AblationStats, runs: Sequence[RunRecord]) -> str:
     note = (f"full model {summary_text(full)}" if full is not None else "")
     note += (f"; constant predictor {fmt(constant)} on the same test frames" if constant is not None else "")
     return (f"<h3>Ablation: each variant against the full model on {_e(name)}</h3>"
-            f'<div class="wide"><table class="num verdicts" id="verdicts-ablation" data-box="verdicts-table">'
+            f'<div class="wide"><table class="num verdicts" id="verdicts-ablation{suffix}" '
+            f'data-box="verdicts-table{suffix}">'
             f"{head}{''.join(rows)}</table></div>"
             f'<p class="small">{note}. Verdict: whether the {LEVEL:.0%} interval of the difference excludes 0 on the '
             f"paper&rsquo;s side, on the other, or not at all. Every test set and metric: "
-            f'<a href="#ablation-stats">the ablation&rsquo;s statistics</a>.</p>')
+            f'<a href="#ablation-stats{suffix}">the ablation&rsquo;s statistics</a>.</p>')
 
 
-def _finetune_verdicts(effects: Mapping[int, Mapping[str, Mapping[str, FinetuneEffect]]]) -> str:
+def _finetune_verdicts(effects: Mapping[int, Mapping[str, Mapping[str, FinetuneEffect]]], suffix: str = "") -> str:
     """Per C and fine-tuning set: finetune - pretrain on the headline metric with its interval and verdict."""
     rows = []
     for channels, per_dataset in sorted(effects.items()):
@@ -849,7 +855,8 @@ def _finetune_verdicts(effects: Mapping[int, Mapping[str, Mapping[str, FinetuneE
     if not rows:
         return ""
     return (f"<h3>Fine-tuning: finetune against pretrain on {HEADLINE_METRIC}</h3>"
-            '<div class="wide"><table class="num verdicts" id="verdicts-finetune" data-box="verdicts-finetune">'
+            f'<div class="wide"><table class="num verdicts" id="verdicts-finetune{suffix}" '
+            f'data-box="verdicts-finetune{suffix}">'
             f"<tr><th>C</th><th>test set</th><th>&Delta; {HEADLINE_METRIC}<br>(finetune &minus; pretrain)</th>"
             f'<th>{LEVEL:.0%} interval</th><th class="verdict">verdict</th><th>seeds<br>(pretrain / finetune)</th></tr>'
             + "".join(rows) + "</table></div>")
@@ -860,9 +867,10 @@ def _verdicts_html(groups: Sequence[tuple[str, Sequence[RunRecord], AblationStat
     """The verdicts of each recipe group (title, runs, stats, finetune effects): the ablation's, then
     fine-tuning's."""
     out = ['<section id="verdicts" data-box="verdicts"><h2>Verdicts</h2>']
-    for title, runs, stats, finetune in groups:
-        found = [part for part in (_ablation_verdicts(stats, runs) if stats is not None else "",
-                                   _finetune_verdicts(finetune) if finetune else "") if part]
+    for index, (title, runs, stats, finetune) in enumerate(groups, 1):
+        suffix = _suffix(index, len(groups))
+        found = [part for part in (_ablation_verdicts(stats, runs, suffix) if stats is not None else "",
+                                   _finetune_verdicts(finetune, suffix) if finetune else "") if part]
         if len(groups) > 1:
             out.append(f"<h3>{_e(title)}</h3>")
         out += found or ['<p class="small">No verdicts yet: no finished ablation runs of a variant beside the full '
@@ -886,13 +894,18 @@ def _unreadable_html(unreadable: Sequence[tuple[str, str]]) -> str:
             f"</tr>{rows}</table></div>")
 
 
+def _suffix(index: int, count: int) -> str:
+    """What tells one recipe group's element ids from another's (nothing for a single group)."""
+    return f"-{index}" if count > 1 else ""
+
+
 def _group_parts(runs: Sequence[RunRecord], tables: Sequence[Table], stats: AblationStats | None,
-                 finetune: Mapping[int, Mapping[str, Mapping[str, FinetuneEffect]]] | None) -> list[str]:
+                 finetune: Mapping[int, Mapping[str, Mapping[str, FinetuneEffect]]] | None,
+                 suffix: str = "") -> list[str]:
     parts = ["<h2>Tables</h2>", *(_table_html(t) for t in tables)]
     if stats is not None:
-        parts += ['<h2 id="ablation-stats">Ablation: every test set and metric</h2>', _stats_html(stats),
-                  _bars_html(stats),
-                  "<h2>Ablation: learning curves</h2>", _overlay_html(runs)]
+        parts += [f'<h2 id="ablation-stats{suffix}">Ablation: every test set and metric</h2>', _stats_html(stats),
+                  _bars_html(stats), "<h2>Ablation: learning curves</h2>", _overlay_html(runs)]
     if finetune is not None:
         parts += ["<h2>Pretrain -&gt; finetune: what fine-tuning changed</h2>", _finetune_html(finetune)]
     return parts
@@ -935,7 +948,8 @@ def render_html(runs: Sequence[RunRecord], tables: Sequence[Table], paper: Mappi
     if several:
         for index, (heading, group_runs, group_tables, group_stats, group_finetune) in enumerate(groups, 1):
             parts += [f'<section data-group="{index}"><h2 class="group">{_e(heading)}</h2>',
-                      *_group_parts(group_runs, group_tables, group_stats, group_finetune), "</section>"]
+                      *_group_parts(group_runs, group_tables, group_stats, group_finetune,
+                                    _suffix(index, len(groups))), "</section>"]
     else:
         parts += _group_parts(runs, tables, stats, finetune)
     parts += ["<h2>Inference time per frame</h2>", _runtime_html(runs, paper)]
