@@ -179,3 +179,20 @@ def test_figures_are_embedded_at_their_display_size(tmp_path: Path) -> None:
     small = run / "vis" / "epoch000_omnithings.png"
     assert base64.b64decode(data_uri(small, 600).split(",", 1)[1]) == small.read_bytes()
     assert data_uri(tmp_path / "missing.png", 600) is None
+
+
+def test_each_recipe_group_has_its_own_verdicts(tmp_path: Path) -> None:
+    root = make_seeds(tmp_path / "runs")
+    # Another learning rate: a second recipe group, never pooled with the first.
+    for i, (variant, value) in enumerate([("full", 1.0), ("interleaving", 2.0), ("full", 3.0), ("interleaving", 4.0)]):
+        make_run(root, f"other/{i}", variant, seed=i // 2, lr=1e-3, metrics={"omnithings": {"MAE": value}})
+    build_report([root], tmp_path / "report")
+    page = (tmp_path / "report" / "index.html").read_text()
+    verdicts = page[page.index('id="verdicts"'):page.index("</section>", page.index('id="verdicts"'))]
+    assert 'id="verdicts-ablation-1"' in verdicts and 'id="verdicts-ablation-2"' in verdicts
+    assert verdicts.index("Recipe group 1 of 2 (15 runs)") < verdicts.index("Recipe group 2 of 2 (4 runs)")
+    second = verdicts[verdicts.index('id="verdicts-ablation-2"'):]
+    # Group 2: interleaving 2, 4 against full 1, 3 -> +1.00 over 2 / 2 seeds, its own statistics linked.
+    assert 'data-row="interleaving" data-kind="diff" data-col="omnithings/MAE">+1.00<' in second
+    assert 'data-kind="seeds" data-col="omnithings/MAE">2 / 2<' in second and 'href="#ablation-stats-2"' in second
+    assert 'id="ablation-stats-2"' in page and 'data-row="all_weighting"' not in second
