@@ -85,11 +85,10 @@ table.qual img { width: 100%; max-width: 300px; height: auto; display: block; ma
 .small { font-size: 12px; color: #555; }
 """
 
-# Sets data-images-loaded="<ok>/<total>" on <body> once every image reports a decoded size,
-# data-charts-drawn="<ok>/<total>" for the SVG charts laid out with a size and lines, and data-layout (JSON: the
-# viewport, the document's scroll width, the page boxes of the elements marked data-box and whether they show) for
-# the browser test;
-# a failed image counts as not ok.
+# Sets on <body>, for the browser test: data-images-loaded="<ok>/<total>" once every image reports a decoded size (a
+# failed image counts as not ok), data-charts-drawn="<ok>/<total>" for the SVG charts laid out with a size and
+# lines, and data-layout (JSON: the viewport, the document's scroll width, the page boxes of the elements marked
+# data-box and whether they show).
 _SCRIPT = """
 window.addEventListener('load', function () {
   var imgs = Array.prototype.slice.call(document.images);
@@ -174,7 +173,8 @@ def nice_axis(lo: float, hi: float, count: int = 5) -> tuple[float, float, list[
         return lo, hi, [lo]
     step = nice_step(lo, hi, count)
     first, last = math.floor(lo / step + 1e-9), math.ceil(hi / step - 1e-9)
-    return first * step, last * step, [round(k * step, 12) for k in range(first, last + 1)]
+    ticks = [round(k * step, 12) for k in range(first, last + 1)]
+    return ticks[0], ticks[-1], ticks
 
 
 def _decimals(step: float) -> int:
@@ -503,6 +503,7 @@ def _curves_html(run: RunRecord) -> str:
 
 
 _VERDICT_CLASS = {"paper's direction": "better", "against the paper": "worse"}
+_DASHES = ("", "5,3", "2,2", "8,3,2,3", "1,3")
 
 
 def std_text(std: float | None) -> str:
@@ -513,7 +514,6 @@ def std_text(std: float | None) -> str:
 def summary_text(summary: Summary) -> str:
     """``mean &plusmn; std (n=...)`` as HTML."""
     return f"{summary.mean:.2f} &plusmn; {std_text(summary.std)} (n={summary.n})"
-_DASHES = ("", "5,3", "2,2", "8,3,2,3", "1,3")
 
 
 def _finetune_html(effects: Mapping[int, Mapping[str, Mapping[str, FinetuneEffect]]]) -> str:
@@ -940,8 +940,8 @@ def render_html(runs: Sequence[RunRecord], tables: Sequence[Table], paper: Mappi
              f'<p class="small">Generated {datetime.now():%Y-%m-%d %H:%M} from {_e(", ".join(inputs))}.</p>']
     if found or sanity:
         parts.append('<h2>Warnings</h2><div id="warnings">'
-                     + "".join(f'<div class="sanity">not better than the constant predictor: {_e(t)}</div>'
-                               for t in sanity)
+                     + ("<h3>Not better than the constant predictor</h3>" if sanity else "")
+                     + "".join(f'<div class="sanity">{_e(t)}</div>' for t in sanity)
                      + "".join(f'<div class="warn">{_e(w)}</div>' for w in found) + "</div>")
     if unreadable:
         parts += ["<h2>Unreadable run folders</h2>", _unreadable_html(unreadable)]
