@@ -47,6 +47,8 @@ def test_ticks_are_round_and_labelled_in_full() -> None:
     assert tick_labels(nice_ticks(-1.0, 1.0)) == ["-1.0", "-0.5", "0", "0.5", "1.0"]
     # The axis widens to the enclosing steps, so its ends carry ticks: 5 .. 15 in steps of 2 -> 4 .. 16.
     assert nice_axis(5.0, 15.0) == (4.0, 16.0, [4.0, 6.0, 8.0, 10.0, 12.0, 14.0, 16.0])
+    # Whole training steps 11 .. 12 get whole ticks, not 11.2, 11.4, ...
+    assert nice_axis(11.0, 12.0, min_step=1.0) == (11.0, 12.0, [11.0, 12.0])
     # Log axes: 1-2-5 per decade, labels as plain numbers.
     assert [value_label(10 ** t) for t in log_ticks(-4.0, -3.0)] == ["0.0001", "0.0002", "0.0005", "0.001"]
     assert [value_label(10 ** t) for t in log_ticks(0.0, 3.0)] == ["1", "10", "100", "1,000"]

@@ -167,11 +167,12 @@ def nice_ticks(lo: float, hi: float, count: int = 5) -> list[float]:
     return [round(k * step, 12) for k in range(first, last + 1)]
 
 
-def nice_axis(lo: float, hi: float, count: int = 5) -> tuple[float, float, list[float]]:
-    """[lo, hi] widened to the enclosing multiples of its :func:`nice_step`, and the ticks at every step."""
+def nice_axis(lo: float, hi: float, count: int = 5, min_step: float = 0.0) -> tuple[float, float, list[float]]:
+    """[lo, hi] widened to the enclosing multiples of its :func:`nice_step` (at least ``min_step``: 1 for whole
+    training steps), and the ticks at every step."""
     if not (math.isfinite(lo) and math.isfinite(hi)) or hi <= lo:
         return lo, hi, [lo]
-    step = nice_step(lo, hi, count)
+    step = max(nice_step(lo, hi, count), min_step)
     first, last = math.floor(lo / step + 1e-9), math.ceil(hi / step - 1e-9)
     ticks = [round(k * step, 12) for k in range(first, last + 1)]
     return ticks[0], ticks[-1], ticks
@@ -268,7 +269,7 @@ def svg_chart(series: Mapping[str, Sequence[tuple[float, float]]], title: str, x
     if y1 == y0:
         y0, y1 = y0 - 0.5, y1 + 0.5
     # Linear axes end on round values, so the first and last tick sit at the plot's edges.
-    x0, x1, x_ticks = nice_axis(x0, x1)
+    x0, x1, x_ticks = nice_axis(x0, x1, min_step=1.0 if all(float(x).is_integer() for x in xs) else 0.0)
     if log_y:
         y_ticks = log_ticks(y0, y1)
         y_labels = [value_label(10 ** t) for t in y_ticks]
