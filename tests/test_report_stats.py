@@ -417,8 +417,8 @@ def test_bars_show_each_variants_interval(seeds: Path, paper: dict[tuple[str, st
 def test_axis_ticks_are_round() -> None:
     from romnistereo.report.html import log_ticks, nice_ticks
 
-    assert nice_ticks(0.0, 82.0) == [0.0, 25.0, 50.0, 75.0]
-    assert nice_ticks(0.5, 1.0) == [0.6, 0.8, 1.0]
+    assert nice_ticks(0.0, 82.0) == [0.0, 20.0, 40.0, 60.0, 80.0]
+    assert nice_ticks(0.5, 1.0) == [0.5, 0.6, 0.7, 0.8, 0.9, 1.0]
     assert [round(10 ** t, 9) for t in log_ticks(0.0, 1.0)] == [1.0, 2.0, 5.0, 10.0]
     assert [round(10 ** t, 9) for t in log_ticks(-4.0, 1.0)] == [1e-4, 1e-3, 1e-2, 0.1, 1.0, 10.0]
 
@@ -542,7 +542,7 @@ def test_single_run_std_is_null_and_no_spread_is_not_resolved(tmp_path: Path) ->
     assert doc["ablation"]["full"]["omnithings"][">1"] == {"mean": 12.0, "std": 0.0, "n": 3}
     assert doc["differences"]["interleaving"]["omnithings"]["MAE"]["verdict"] == NO_SPREAD
     page = (tmp_path / "report" / "index.html").read_text()
-    assert "50.00 &plusmn; - (n=1)" in page and "not resolved (no spread)" in page
+    assert "50.00 &plusmn; &ndash; (n=1)" in page and "not resolved (no spread)" in page
     md = (tmp_path / "report" / "report.md").read_text()
     assert "| zero_context | omnithings | >1 | 50.00 ± - (n=1) | 12.00 ± 0.00 (n=3) | +38.00 [-] | - |" in md
     assert "give the same number on every seed" in md
@@ -583,5 +583,5 @@ def test_sanity_flags_runs_and_rows_not_better_than_the_constant_predictor(tmp_p
     head = md.index("## Not better than the constant predictor")
     assert head < md.index("### Ablation study (Table III)") and f"- {flags[2].text}" in md
     page = (tmp_path / "report" / "index.html").read_text()
-    assert "sanity: ablation row all_weighting (mean of 3 runs): omnihouse MAE 10.33" in page
+    assert "ablation row all_weighting (mean of 3 runs): omnihouse MAE 10.33" in page[page.index('class="sanity"'):]
     assert len(report.sanity) == 5

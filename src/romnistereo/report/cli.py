@@ -197,7 +197,7 @@ def build_report(paths: Sequence[str | Path], out: str | Path, overwrite: bool =
         "index.html": render_html(runs, first.tables, paper, title, [str(p) for p in paths], first.stats,
                                   first.finetune, groups=[(_group_title(g, len(groups)), g.group.runs, g.tables,
                                                            g.stats, g.finetune) for g in groups],
-                                  warnings=[*(f"sanity: {t}" for t in sanity), *warnings],
+                                  warnings=warnings, sanity=sanity,
                                   unreadable=[(str(u.path), u.reason) for u in unreadable],
                                   run_groups={str(r.path): group_of[id(r)] for r in runs}),
         "report.json": json.dumps(_json_safe(document), indent=2, default=str, allow_nan=False) + "\n",
