@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from romnistereo.apps import train as train_app
+from romnistereo.training import run as train_run
 
 from conftest import TINY_EQUI, TINY_N, compose_tiny_train
 
@@ -56,7 +56,7 @@ def _train_losses(run_dir: Path) -> list[float]:
 def test_training_steps_on_cuda(tiny_dataset: Callable[..., Path], tmp_path: Path, network: list[str],
                                 backend: str) -> None:
     cfg = compose_tiny_train(tiny_dataset().parent, tmp_path / "run", *GPU_RUN, f"model.backend={backend}", *network)
-    run_dir = train_app.run(cfg)
+    run_dir = train_run.run(cfg)
     losses = _train_losses(run_dir)
     assert len(losses) == 2 and all(math.isfinite(v) for v in losses), losses
     timing = json.loads((run_dir / "timing.json").read_text())
@@ -91,7 +91,7 @@ def test_lightning_16_mixed_on_cuda(tiny_dataset: Callable[..., Path], tmp_path:
 def test_fp16_mixed_precision_key_on_cuda(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
     """The run's precision key as the official training ran: fp16 autocast with a gradient scaler."""
     cfg = compose_tiny_train(tiny_dataset().parent, tmp_path / "run", *GPU_RUN, "precision=fp16-mixed")
-    run_dir = train_app.run(cfg)
+    run_dir = train_run.run(cfg)
     losses = _train_losses(run_dir)
     assert len(losses) == 2 and all(math.isfinite(v) for v in losses), losses
     import yaml
@@ -112,7 +112,7 @@ def test_fp16_mixed_survives_a_skipped_step_on_cuda(tiny_dataset: Callable[..., 
                              "+callbacks.nan.rank=0", "+callbacks.trace._target_=test_runs_ddp.WeightTrace",
                              f"+callbacks.trace.path={trace}")
     with pytest.warns(UserWarning, match="skipping the update: non-finite training loss nan at global step 1"):
-        run_dir = train_app.run(cfg)
+        run_dir = train_run.run(cfg)
     assert weight_changes(trace) == [False, True]  # batch 1 (NaN) kept batch 0's weights, batch 2 trained
     ckpt = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
     assert ckpt["global_step"] == 3

@@ -10,8 +10,8 @@ from types import ModuleType
 import pytest
 import torch
 
-from romnistereo.apps import train as train_app
 from romnistereo.model.generators import AllWeighting, Interleaving, OppositeAdaptive, VolumeGenerator
+from romnistereo.training import run as train_run
 from conftest import compose_tiny_train, load_benchmark
 
 
@@ -55,7 +55,7 @@ def test_weight_statistics_match_a_hand_computation(script: ModuleType) -> None:
 def test_a_runs_opposite_weighting_never_takes_both_volumes_from_one_camera(
         script: ModuleType, tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
     cfg = compose_tiny_train(tiny_dataset().parent, tmp_path / "run", "trainer.max_steps=2", "test=false")
-    run_dir = train_app.run(cfg)
+    run_dir = train_run.run(cfg)
     stats = script.measure(run_dir, "last", 1, None)["tiny"]
     assert stats["shared_weight"] == 0.0
     assert stats["same_camera"] == 0.0  # the reference comes from front/back, the target from right/left

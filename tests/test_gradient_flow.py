@@ -9,7 +9,7 @@ from types import ModuleType
 import pytest
 import torch
 
-from romnistereo.apps import train as train_app
+from romnistereo.training import run as train_run
 from conftest import compose_tiny_train, load_benchmark
 
 
@@ -21,7 +21,7 @@ def script() -> ModuleType:
 def test_saturated_gates_show_as_large_preactivations_and_no_gradient(
         script: ModuleType, tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
     cfg = compose_tiny_train(tiny_dataset().parent, tmp_path / "run", "trainer.max_steps=2", "test=false")
-    run_dir = train_app.run(cfg)
+    run_dir = train_run.run(cfg)
     # The same network with every gate's bias at 1e4: each sigmoid / tanh is saturated at every pixel, whatever
     # its input (scaling the weights instead leaves the pixels whose input is near zero unsaturated).
     ckpt = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)

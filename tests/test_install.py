@@ -66,11 +66,11 @@ def test_logger_configs_name_the_extra_they_need() -> None:
 
 def test_tensorboard_logger_writes_events(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
     pytest.importorskip("tensorboard", reason="logger=tensorboard needs the extra: pip install -e '.[tensorboard]'")
-    from romnistereo.apps import train as train_app
+    from romnistereo.training import run as train_run
 
     cfg = compose_tiny_train(tiny_dataset().parent, tmp_path / "run", "logger=tensorboard", "trainer.max_steps=2",
                              "trainer.log_every_n_steps=1", "test=false")
-    run_dir = train_app.run(cfg)
+    run_dir = train_run.run(cfg)
     events = list((run_dir / "tensorboard").glob("**/events.out.tfevents.*"))
     assert events and all(e.stat().st_size > 0 for e in events), sorted(run_dir.rglob("*"))
     assert list(run_dir.glob("csv/**/metrics.csv"))

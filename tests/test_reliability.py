@@ -114,15 +114,15 @@ def _first_epoch_losses(run_dir: Path) -> list[str]:
 
 
 def test_same_seed_same_first_epoch_losses(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
-    from romnistereo.apps import train as train_app
+    from romnistereo.training import run as train_run
 
     root = tiny_dataset(frames=8, test=2).parent
-    runs = [train_app.run(compose_train(root, tmp_path / f"run{i}", "trainer.max_epochs=1", "test=false",
+    runs = [train_run.run(compose_train(root, tmp_path / f"run{i}", "trainer.max_epochs=1", "test=false",
                                         "trainer.log_every_n_steps=1", "data.augment=true", "seed=7"))
             for i in range(2)]
     first, second = (_first_epoch_losses(r) for r in runs)
     assert first and first == second
-    other = train_app.run(compose_train(root, tmp_path / "run_other_seed", "trainer.max_epochs=1", "test=false",
+    other = train_run.run(compose_train(root, tmp_path / "run_other_seed", "trainer.max_epochs=1", "test=false",
                                         "trainer.log_every_n_steps=1", "data.augment=true", "seed=8"))
     assert _first_epoch_losses(other) != first
 
@@ -140,13 +140,13 @@ def test_a_failing_ddp_rank_fails_the_whole_job(tiny_dataset: Callable[..., Path
 
 
 def test_init_from_another_architecture_names_the_keys(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
-    from romnistereo.apps import train as train_app
     from romnistereo.model.official import CheckpointMismatchError
+    from romnistereo.training import run as train_run
 
     root = tiny_dataset().parent
-    parent = train_app.run(compose_train(root, tmp_path / "c4", "trainer.max_epochs=1", "test=false",
+    parent = train_run.run(compose_train(root, tmp_path / "c4", "trainer.max_epochs=1", "test=false",
                                        "model.base_channel=4"))
     with pytest.raises(CheckpointMismatchError, match=r"mis-shaped keys .*encoder") as err:
-        train_app.run(compose_train(root, tmp_path / "c8", f"init_from={parent}", "model.base_channel=8"))
+        train_run.run(compose_train(root, tmp_path / "c8", f"init_from={parent}", "model.base_channel=8"))
     assert str(parent / "checkpoints" / "last.ckpt") in str(err.value)
     assert not (tmp_path / "c8" / "checkpoints").exists()  # failed before any training

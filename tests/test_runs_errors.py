@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from romnistereo.apps import train as train_app
+from romnistereo.apps.train import main as train_main
+from romnistereo.training.run import TrainConfigError
 
 from conftest import TINY_EQUI, TINY_N
 
@@ -22,7 +23,7 @@ def _main(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], *
     monkeypatch.setattr(sys, "argv", ["romni-train", *argv])
     monkeypatch.delenv("HYDRA_FULL_ERROR", raising=False)
     with pytest.raises(SystemExit) as exit_info:
-        train_app.main()
+        train_main()
     out = capsys.readouterr()
     return int(exit_info.value.code or 0), out.err + out.out
 
@@ -114,8 +115,8 @@ def test_full_error_shows_the_traceback(monkeypatch: pytest.MonkeyPatch, capsys:
                                         tiny_dataset: Callable[..., Path]) -> None:
     monkeypatch.setattr(sys, "argv", ["romni-train", *_tiny(tiny_dataset().parent), "model.backend=bogus"])
     monkeypatch.setenv("HYDRA_FULL_ERROR", "1")
-    with pytest.raises(train_app.TrainConfigError, match="model.backend=bogus"):
-        train_app.main()
+    with pytest.raises(TrainConfigError, match="model.backend=bogus"):
+        train_main()
 
 
 def test_missing_logger_package_names_the_extra(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],

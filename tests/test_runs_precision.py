@@ -11,8 +11,8 @@ import torch
 import yaml
 from hydra import compose, initialize_config_dir
 
-from romnistereo.apps import train as train_app
 from romnistereo.apps.inference import load_for_inference
+from romnistereo.training import run as train_run
 from romnistereo.training.module import RomniStereoModule
 from romnistereo.training.precision import (
     PrecisionError,
@@ -74,7 +74,7 @@ def test_mixed_precision_plugins_leave_autocast_to_the_model() -> None:
 def test_bf16_run_records_the_key_and_trains(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
     cfg = compose_tiny_train(tiny_dataset().parent, tmp_path / "run", "precision=bf16", "trainer.max_steps=2",
                              "test=false")
-    run_dir = train_app.run(cfg)
+    run_dir = train_run.run(cfg)
     saved = yaml.safe_load((run_dir / "config.yaml").read_text())
     assert (saved["precision"], saved["trainer"]["precision"], saved["model"]["precision"]) == \
         ("bf16", "bf16-mixed", "bf16")

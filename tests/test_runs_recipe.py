@@ -12,8 +12,8 @@ from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
-from romnistereo.apps import train as train_app
 from romnistereo.apps.common import register_resolvers
+from romnistereo.training import run as train_run
 from romnistereo.training.module import RomniStereoModule
 from romnistereo.training.network import build_network
 from romnistereo.training.recipe import recipe_record, scaled_lr
@@ -160,7 +160,7 @@ def test_the_main_job_is_no_paper_run() -> None:
 def test_every_run_records_it(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
     cfg = compose_tiny_train(tiny_dataset().parent, tmp_path / "run", "trainer.max_steps=1", "test=false",
                              "callbacks.last_checkpoint.every_n_train_steps=50")
-    run_dir = train_app.run(cfg)
+    run_dir = train_run.run(cfg)
     # Both checkpoint callbacks refresh the one last.ckpt (no last-v1.ckpt beside it).
     assert sorted(p.name for p in (run_dir / "checkpoints").iterdir()) == ["epoch000.ckpt", "last.ckpt"]
     recipe = yaml.safe_load((run_dir / "config.yaml").read_text())["recipe"]

@@ -237,7 +237,7 @@ def test_lr_search_minimises_the_objective(tiny_dataset: Callable[..., Path], tm
 
 
 def test_latest_finds_the_parent_of_the_same_seed(tmp_path: Path) -> None:
-    from romnistereo.apps.common import RunFolderError, resolve_init_source
+    from romnistereo.training.lineage import RunFolderError, resolve_init_source
 
     def finished(name: str, seed: int) -> Path:
         run = tmp_path / "main_table_pretrain_C4" / "multirun" / name

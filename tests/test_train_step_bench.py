@@ -8,7 +8,7 @@ from types import ModuleType
 
 import pytest
 
-from romnistereo.apps import train as train_app
+from romnistereo.training import run as train_run
 from conftest import compose_tiny_train, load_benchmark
 
 
@@ -20,7 +20,7 @@ def script() -> ModuleType:
 def test_every_recompute_level_trains_the_same_losses(
         script: ModuleType, tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
     cfg = compose_tiny_train(tiny_dataset().parent, tmp_path / "run", "trainer.max_steps=2", "test=false")
-    run_dir = train_app.run(cfg)
+    run_dir = train_run.run(cfg)
     results = {level: script.measure(run_dir, steps=2, warmup=1, recompute=level) for level in ("none", "light")}
     for level, result in results.items():
         assert result["recompute"] == level

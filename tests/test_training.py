@@ -13,10 +13,9 @@ import yaml
 from hydra import compose, initialize_config_dir
 
 from romnistereo.accel.recompute import recompute_level
-from romnistereo.apps import train as train_app
-from romnistereo.apps.common import RunFolderError
 from romnistereo.data.datamodule import OmniMVSDataModule
-from romnistereo.training.lineage import sha256_of
+from romnistereo.training import run as train_run
+from romnistereo.training.lineage import RunFolderError, sha256_of
 from romnistereo.training.module import NonFiniteLossError, RomniStereoModule
 
 from conftest import CONF, TINY_EQUI, TINY_N, compose_tiny_train as compose_train
@@ -106,7 +105,7 @@ def test_nonfinite_loss_names_step_and_frames(tiny_dataset: Callable[..., Path])
 def test_fit_checkpoint_eval_reproduces_metrics(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
     root = tiny_dataset().parent
     cfg = compose_train(root, tmp_path / "run", "model.base_channel=3")
-    run_dir = train_app.run(cfg)
+    run_dir = train_run.run(cfg)
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert set(metrics) == {"tiny"} and set(metrics["tiny"]) == {">1", ">3", ">5", "MAE", "RMS"}
     assert (run_dir / "checkpoints" / "last.ckpt").is_file()
@@ -150,17 +149,17 @@ def test_resume_continues_from_the_saved_step(tiny_dataset: Callable[..., Path],
                                               monkeypatch: pytest.MonkeyPatch) -> None:
     root = tiny_dataset(frames=10, test=2).parent  # 8 train frames: 6 train + 2 val -> 6 steps per epoch
     cfg = compose_train(root, tmp_path / "run", "trainer.max_epochs=2")
-    real_build = train_app.build_trainer
-    monkeypatch.setattr(train_app, "build_trainer", lambda c: real_build(c, [_CrashAt(9)]))
+    real_build = train_run.build_trainer
+    monkeypatch.setattr(train_run, "build_trainer", lambda c: real_build(c, [_CrashAt(9)]))
     with pytest.raises(_Crash):
-        train_app.run(cfg)
+        train_run.run(cfg)
     ckpt = tmp_path / "run" / "checkpoints"
     saved = torch.load(ckpt / "last.ckpt", map_location="cpu", weights_only=False)
     assert saved["global_step"] in (6, 8)  # epoch end (6) or the step-8 crash-safe save, whichever was later
-    monkeypatch.setattr(train_app, "build_trainer", real_build)
+    monkeypatch.setattr(train_run, "build_trainer", real_build)
 
     resumed = compose_train(root, tmp_path / "ignored", f"resume={tmp_path / 'run'}", f"paths.run_dir={tmp_path / 'run'}")
-    run_dir = train_app.run(resumed)
+    run_dir = train_run.run(resumed)
     assert run_dir == tmp_path / "run"
     final = torch.load(ckpt / "last.ckpt", map_location="cpu", weights_only=False)
     assert final["global_step"] == 12 and final["epoch"] == 1
@@ -171,7 +170,7 @@ def test_resume_continues_from_the_saved_step(tiny_dataset: Callable[..., Path],
 
 def test_reference_backend_runs_and_is_recorded(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
     cfg = compose_train(tiny_dataset().parent, tmp_path / "run", "model.backend=reference", "trainer.max_epochs=1")
-    run_dir = train_app.run(cfg)
+    run_dir = train_run.run(cfg)
     timing = json.loads((run_dir / "timing.json").read_text())
     assert timing["backend"] == "reference" and timing["accelerations"] == []
     assert yaml.safe_load((run_dir / "config.yaml").read_text())["model"]["backend"] == "reference"
@@ -182,7 +181,7 @@ def test_resume_without_checkpoint_is_an_error(tiny_dataset: Callable[..., Path]
     (tmp_path / "empty_run").mkdir()
     cfg = compose_train(root, tmp_path / "empty_run", f"resume={tmp_path / 'empty_run'}")
     with pytest.raises(RunFolderError, match="no checkpoint found"):
-        train_app.run(cfg)
+        train_run.run(cfg)
 
 
 def test_existing_results_are_not_overwritten(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
@@ -190,14 +189,14 @@ def test_existing_results_are_not_overwritten(tiny_dataset: Callable[..., Path],
     (tmp_path / "run" / "checkpoints").mkdir(parents=True)
     (tmp_path / "run" / "checkpoints" / "last.ckpt").write_bytes(b"precious")
     with pytest.raises(RunFolderError, match="already holds results"):
-        train_app.run(compose_train(root, tmp_path / "run"))
+        train_run.run(compose_train(root, tmp_path / "run"))
     assert (tmp_path / "run" / "checkpoints" / "last.ckpt").read_bytes() == b"precious"
 
 
 def test_finetune_records_lineage(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
     root = tiny_dataset().parent
-    parent = train_app.run(compose_train(root, tmp_path / "parent", "trainer.max_epochs=1", "test=false"))
-    child = train_app.run(compose_train(root, tmp_path / "child", f"init_from={parent}", "trainer.max_epochs=1",
+    parent = train_run.run(compose_train(root, tmp_path / "parent", "trainer.max_epochs=1", "test=false"))
+    child = train_run.run(compose_train(root, tmp_path / "child", f"init_from={parent}", "trainer.max_epochs=1",
                                         "stage=finetune"))
     lineage = yaml.safe_load((child / "config.yaml").read_text())["lineage"]
     ckpt = parent / "checkpoints" / "last.ckpt"
@@ -213,13 +212,13 @@ def test_finetune_records_lineage(tiny_dataset: Callable[..., Path], tmp_path: P
 def test_resume_keeps_the_first_logs(tiny_dataset: Callable[..., Path], tmp_path: Path,
                                      monkeypatch: pytest.MonkeyPatch) -> None:
     root = tiny_dataset().parent
-    real_build = train_app.build_trainer
-    monkeypatch.setattr(train_app, "build_trainer", lambda c: real_build(c, [_CrashAt(4)]))
+    real_build = train_run.build_trainer
+    monkeypatch.setattr(train_run, "build_trainer", lambda c: real_build(c, [_CrashAt(4)]))
     with pytest.raises(_Crash):
-        train_app.run(compose_train(root, tmp_path / "run", "trainer.log_every_n_steps=1"))
+        train_run.run(compose_train(root, tmp_path / "run", "trainer.log_every_n_steps=1"))
     first = (tmp_path / "run" / "csv" / "metrics.csv").read_text()
-    monkeypatch.setattr(train_app, "build_trainer", real_build)
-    train_app.run(compose_train(root, tmp_path / "run", f"resume={tmp_path / 'run'}", "trainer.log_every_n_steps=1"))
+    monkeypatch.setattr(train_run, "build_trainer", real_build)
+    train_run.run(compose_train(root, tmp_path / "run", f"resume={tmp_path / 'run'}", "trainer.log_every_n_steps=1"))
     assert (tmp_path / "run" / "csv" / "metrics.csv").read_text() == first
     assert list((tmp_path / "run" / "csv").glob("resume_*/metrics.csv"))
 

@@ -10,7 +10,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig
 
 from romnistereo.apps.common import register_resolvers
-from romnistereo.apps.train import save_run_config
+from romnistereo.training.run import save_run_config
 from romnistereo.training.variants import (
     CUSTOM,
     builtin_variant_models,

@@ -1,6 +1,8 @@
-"""OmniMVS evaluation metrics (the official ``evalError``) as one torchmetrics Metric."""
+"""OmniMVS evaluation metrics (the official ``evalError``) as one torchmetrics Metric, and their console table."""
 
 from __future__ import annotations
+
+from collections.abc import Mapping
 
 import torch
 from torch import Tensor
@@ -71,3 +73,13 @@ class OmniMVSMetrics(Metric):
         """{">1", ">3", ">5", "MAE", "RMS"}: frame means (NaN when no frame was counted)."""
         means = self.sums / self.frames if self.frames > 0 else torch.full_like(self.sums, float("nan"))
         return {name: means[i] for i, name in enumerate(METRIC_NAMES)}
+
+
+def metrics_table(results: Mapping[str, Mapping[str, float]], title: str = "metrics") -> str:
+    """``{dataset: {metric: value}}`` as an aligned plain-text table, one row per dataset (values in %)."""
+    header = ["dataset", *METRIC_NAMES]
+    rows = [[name, *(f"{vals.get(k, float('nan')):.2f}" for k in METRIC_NAMES)] for name, vals in results.items()]
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+    fmt = lambda r: "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))  # noqa: E731
+    lines = [title, fmt(header), fmt(["-" * w for w in widths]), *(fmt(r) for r in rows)]
+    return "\n".join(lines)

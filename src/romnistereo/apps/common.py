@@ -1,4 +1,4 @@
-"""What the Hydra apps share: where the configs are, run-folder resolvers (SLURM-aware), checkpoint lookup."""
+"""What the Hydra apps share: where the configs are, the run-folder resolvers (SLURM-aware), the launcher plugin."""
 
 from __future__ import annotations
 
@@ -7,19 +7,13 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
-import yaml
 from hydra.errors import CompactHydraException
 from omegaconf import OmegaConf
 from omegaconf.errors import InterpolationResolutionError
 
 from romnistereo.data.loading import available_cpus
-from romnistereo.training.lineage import (
-    RUN_CONFIG,
-    RunFolderError,
-    newest_checkpoint,
-    resolve_checkpoint,
-    run_dir_of,
-)
+from romnistereo.training.lineage import RunFolderError, newest_checkpoint, run_dir_of
+from romnistereo.training.slurm import slurm_job_tag, slurm_restart_count
 
 #: The package holding the Hydra configs: the project's conf/ folder, installed under this name by the wheel and by
 #: the editable install alike (see setup.py).
@@ -41,70 +35,6 @@ def config_path() -> str:
             "(pip install -e . in its checkout, or pip install the wheel)"
         )
     return f"pkg://{CONF_PACKAGE}"
-
-
-def latest_finished_run(runs_dir: str | os.PathLike, task_name: str, seed: int | None = None) -> Path:
-    """The newest run folder of ``task_name`` under ``runs_dir`` that finished (has metrics.json and last.ckpt);
-    with ``seed``, the newest of those whose ``config.yaml`` has that seed.
-
-    Sweeps use it so that a finetune job finds its pretrain parent without hand-editing (``latest:<task_name>``,
-    ``latest:<task_name>:seed=<n>``).
-    """
-    base = Path(runs_dir).expanduser() / task_name
-    candidates = [p.parent.parent for p in base.glob("**/checkpoints/last.ckpt") if (p.parent.parent / "metrics.json").is_file()]
-    if seed is not None:
-        candidates = [p for p in candidates if _run_seed(p) == seed]
-    if not candidates:
-        which = f"'{task_name}' run" + ("" if seed is None else f" with seed={seed}")
-        raise RunFolderError(
-            f"{base}: no finished {which} (a folder with checkpoints/last.ckpt and metrics.json); "
-            f"run that stage first or pass init_from=<checkpoint or run folder>"
-        )
-    return max(candidates, key=lambda p: (p / "metrics.json").stat().st_mtime)
-
-
-def _run_seed(run_dir: Path) -> int | None:
-    config = run_dir / RUN_CONFIG
-    if not config.is_file():
-        return None
-    seed = (yaml.safe_load(config.read_text()) or {}).get("seed")
-    return int(seed) if seed is not None else None
-
-
-def resolve_init_source(source: str, runs_dir: str | os.PathLike) -> Path:
-    """``latest:<task>`` / ``latest:<task>:seed=<n>`` -> that task's newest finished run folder (of that seed);
-    anything else is a path."""
-    text = str(source)
-    if text.startswith("latest:"):
-        task, _, option = text.split(":", 1)[1].partition(":")
-        if not option:
-            return latest_finished_run(runs_dir, task)
-        key, _, value = option.partition("=")
-        if key != "seed" or not value.strip().lstrip("-").isdigit():
-            raise RunFolderError(f"init_from={text}: expected latest:<task> or latest:<task>:seed=<whole number>")
-        return latest_finished_run(runs_dir, task, seed=int(value))
-    return Path(text).expanduser()
-
-
-def slurm_job_tag() -> str | None:
-    """``slurm_<job id>`` (``slurm_<array job id>_<task id>`` for an array task) when this process is a SLURM batch
-    task (what Lightning's ``SLURMEnvironment`` detects: ``SLURM_NTASKS`` set, the job not named 'bash' or
-    'interactive'); None otherwise. A requeued job keeps its id, so its run folder survives the requeue."""
-    env = os.environ
-    if "SLURM_NTASKS" not in env or env.get("SLURM_JOB_NAME") in ("bash", "interactive"):
-        return None
-    if env.get("SLURM_ARRAY_JOB_ID") and env.get("SLURM_ARRAY_TASK_ID"):
-        return f"slurm_{env['SLURM_ARRAY_JOB_ID']}_{env['SLURM_ARRAY_TASK_ID']}"
-    job = env.get("SLURM_JOB_ID")
-    return f"slurm_{job}" if job else None
-
-
-def slurm_restart_count() -> int:
-    """How often SLURM has restarted (requeued) this job: ``SLURM_RESTART_COUNT``, 0 outside SLURM."""
-    try:
-        return int(os.environ.get("SLURM_RESTART_COUNT", "0") or 0) if slurm_job_tag() else 0
-    except ValueError:
-        return 0
 
 
 def _unset(resume: object) -> bool:

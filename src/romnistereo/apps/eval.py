@@ -26,7 +26,6 @@ from torch.utils.data import DataLoader
 
 from romnistereo.apps.common import config_path, register_resolvers
 from romnistereo.atomic import write_text
-from romnistereo.apps.console import metrics_table
 from romnistereo.apps.inference import (
     InferenceError,
     InferenceSpec,
@@ -42,7 +41,7 @@ from romnistereo.data.omnimvs import DEFAULT_GT_FMT, OmniMVSDataset
 from romnistereo.data.splits import format_frames
 from romnistereo.formats import DataFileError
 from romnistereo.geometry import load_rig
-from romnistereo.metrics import OmniMVSMetrics
+from romnistereo.metrics import OmniMVSMetrics, metrics_table
 
 log = logging.getLogger(__name__)
 

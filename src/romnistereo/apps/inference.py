@@ -26,7 +26,6 @@ from omegaconf.errors import OmegaConfBaseException
 from torch import nn
 
 from romnistereo.accel import BACKENDS, accelerate
-from romnistereo.apps.common import RunFolderError, resolve_checkpoint
 from romnistereo.data.io import DataFileError
 from romnistereo.data.loading import default_num_workers
 from romnistereo.data.omnimvs import OmniMVSOptions
@@ -36,7 +35,7 @@ from romnistereo.model.official import (
     build_model_from_checkpoint,
     load_state_dict_checked,
 )
-from romnistereo.training.lineage import read_lightning_state
+from romnistereo.training.lineage import RunFolderError, read_lightning_state, resolve_checkpoint
 from romnistereo.training.network import build_network
 
 log = logging.getLogger(__name__)

@@ -124,3 +124,46 @@ def init_from(net: nn.Module, source: str | os.PathLike) -> dict[str, Any]:
         record["parent_run_dir"] = str(parent_dir)
         record["parent_config"] = yaml.safe_load(config_path.read_text())
     return record
+
+
+def latest_finished_run(runs_dir: str | os.PathLike, task_name: str, seed: int | None = None) -> Path:
+    """The newest run folder of ``task_name`` under ``runs_dir`` that finished (has metrics.json and last.ckpt);
+    with ``seed``, the newest of those whose ``config.yaml`` has that seed.
+
+    Sweeps use it so that a finetune job finds its pretrain parent without hand-editing (``latest:<task_name>``,
+    ``latest:<task_name>:seed=<n>``).
+    """
+    base = Path(runs_dir).expanduser() / task_name
+    candidates = [p.parent.parent for p in base.glob("**/checkpoints/last.ckpt") if (p.parent.parent / "metrics.json").is_file()]
+    if seed is not None:
+        candidates = [p for p in candidates if _run_seed(p) == seed]
+    if not candidates:
+        which = f"'{task_name}' run" + ("" if seed is None else f" with seed={seed}")
+        raise RunFolderError(
+            f"{base}: no finished {which} (a folder with checkpoints/last.ckpt and metrics.json); "
+            f"run that stage first or pass init_from=<checkpoint or run folder>"
+        )
+    return max(candidates, key=lambda p: (p / "metrics.json").stat().st_mtime)
+
+
+def _run_seed(run_dir: Path) -> int | None:
+    config = run_dir / RUN_CONFIG
+    if not config.is_file():
+        return None
+    seed = (yaml.safe_load(config.read_text()) or {}).get("seed")
+    return int(seed) if seed is not None else None
+
+
+def resolve_init_source(source: str, runs_dir: str | os.PathLike) -> Path:
+    """``latest:<task>`` / ``latest:<task>:seed=<n>`` -> that task's newest finished run folder (of that seed);
+    anything else is a path."""
+    text = str(source)
+    if text.startswith("latest:"):
+        task, _, option = text.split(":", 1)[1].partition(":")
+        if not option:
+            return latest_finished_run(runs_dir, task)
+        key, _, value = option.partition("=")
+        if key != "seed" or not value.strip().lstrip("-").isdigit():
+            raise RunFolderError(f"init_from={text}: expected latest:<task> or latest:<task>:seed=<whole number>")
+        return latest_finished_run(runs_dir, task, seed=int(value))
+    return Path(text).expanduser()
