@@ -14,10 +14,10 @@ import torch
 import yaml
 
 from romnistereo.apps.eval import main
-from romnistereo.apps.inference import load_for_inference
 from romnistereo.data.datamodule import collate
 from romnistereo.data.omnimvs import OmniMVSDataset, OmniMVSOptions
 from romnistereo.formats import write_image, write_invdepth
+from romnistereo.inference import load_for_inference
 from romnistereo.metrics import OmniMVSMetrics
 from romnistereo.model import RomniStereo, save_official_checkpoint
 from romnistereo.training.module import RomniStereoModule

@@ -11,7 +11,8 @@ a sibling on its own layer:
 * ``model``: the network;
 * ``accel``: the speed paths, which patch the model (the model never knows of them);
 * ``metrics`` | ``visualize``: what training and the apps compute and draw from a prediction;
-* ``training``: the Lightning module, callbacks, checkpoints and lineage;
+* ``training``: the Lightning module, callbacks, checkpoints and lineage, one training run;
+* ``inference``: a trained network loaded for inference, its metrics over a dataset and its prediction files;
 * ``benchmarking``: the harness behind romni-bench;
 * ``apps``: the Hydra applications and the console entry points;
 * ``report``: romni-report, which reads what the apps wrote.
@@ -44,6 +45,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("accel",),
     ("metrics", "visualize"),
     ("training",),
+    ("inference",),
     ("benchmarking",),
     ("apps",),
     ("report",),

@@ -11,7 +11,7 @@ import torch
 import yaml
 from hydra import compose, initialize_config_dir
 
-from romnistereo.apps.inference import load_for_inference
+from romnistereo.inference import load_for_inference
 from romnistereo.training import run as train_run
 from romnistereo.training.module import RomniStereoModule
 from romnistereo.training.precision import (

@@ -1,23 +1,49 @@
-"""What the Hydra apps share: where the configs are, the run-folder resolvers (SLURM-aware), the launcher plugin."""
+"""What the Hydra apps share: where the configs are, the run-folder resolvers (SLURM-aware), the launcher plugin,
+the inference apps' keys and output guard, and the one-line report of the user's errors."""
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import os
-from collections.abc import Callable
+import sys
+from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any, TypeVar
 
-from hydra.errors import CompactHydraException
-from omegaconf import OmegaConf
-from omegaconf.errors import InterpolationResolutionError
+from hydra.errors import CompactHydraException, HydraException
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import InterpolationResolutionError, OmegaConfBaseException
+from torch import nn
 
+from romnistereo.data.io import DataFileError
 from romnistereo.data.loading import available_cpus
+from romnistereo.geometry import ConfigError
+from romnistereo.inference import InferenceError, InferenceSpec, load_for_inference
+from romnistereo.model.official import CheckpointMismatchError
 from romnistereo.training.lineage import RunFolderError, newest_checkpoint, run_dir_of
 from romnistereo.training.slurm import slurm_job_tag, slurm_restart_count
 
 #: The package holding the Hydra configs: the project's conf/ folder, installed under this name by the wheel and by
 #: the editable install alike (see setup.py).
 CONF_PACKAGE = "romnistereo.conf"
+
+T = TypeVar("T")
+
+
+class OutputExistsError(FileExistsError):
+    """An output that would overwrite earlier results; the message names the files and ``overwrite=true``."""
+
+
+#: Errors of the user's input: the apps print the message alone (no traceback) and exit with status 2.
+USER_ERRORS: tuple[type[BaseException], ...] = (
+    InferenceError,
+    OutputExistsError,
+    RunFolderError,
+    DataFileError,
+    ConfigError,
+    CheckpointMismatchError,
+)
 
 
 def config_path() -> str:
@@ -120,3 +146,57 @@ def register_resolvers() -> None:
     for name, fn in resolvers.items():
         if not OmegaConf.has_resolver(name):
             OmegaConf.register_new_resolver(name, fn, use_cache=True)
+
+
+def load_from_config(cfg: DictConfig) -> tuple[nn.Module, InferenceSpec]:
+    """:func:`load_for_inference` with the apps' keys: ``ckpt_path``, ``device``, ``model.iters`` and the
+    ``data.equirect_size`` / ``data.num_invdepth`` / ``data.phi_deg`` overrides (null: the checkpoint's)."""
+    return load_for_inference(
+        require(cfg, "ckpt_path", "a run folder, one of our .ckpt files or an official .pth"),
+        device=cfg.get("device"),
+        iters=OmegaConf.select(cfg, "model.iters", default=None),
+        equirect_size=OmegaConf.select(cfg, "data.equirect_size", default=None),
+        num_invdepth=OmegaConf.select(cfg, "data.num_invdepth", default=None),
+        phi_deg=OmegaConf.select(cfg, "data.phi_deg", default=None),
+        backend=str(OmegaConf.select(cfg, "model.backend", default="auto")),
+    )
+
+
+def require(cfg: DictConfig, key: str, what: str) -> Any:
+    """``cfg[key]``, or an :class:`InferenceError` saying how to pass it when it is missing (``???``) or null."""
+    if OmegaConf.is_missing(cfg, key) or cfg.get(key) in (None, ""):
+        raise InferenceError(f"{key} is required: pass {key}=<{what}> on the command line")
+    return cfg[key]
+
+
+def guard_outputs(paths: Iterable[Path], overwrite: bool) -> None:
+    """Refuse to replace existing result files unless ``overwrite``."""
+    existing = [p for p in paths if p.exists()]
+    if existing and not overwrite:
+        shown = ", ".join(str(p) for p in existing[:5]) + (f" (+{len(existing) - 5} more)" if len(existing) > 5 else "")
+        raise OutputExistsError(
+            f"{len(existing)} output file(s) already exist: {shown}; pick another output_dir or pass overwrite=true "
+            "to replace them"
+        )
+
+
+def report_errors(prog: str) -> Callable[[Callable[..., T]], Callable[..., T]]:
+    """Decorate an app's Hydra task: user errors print ``prog: error: message`` (no traceback) and exit 2.
+
+    Hydra would otherwise print its own partial traceback; ``HYDRA_FULL_ERROR=1`` still shows everything.
+    """
+
+    def wrap(fn: Callable[..., T]) -> Callable[..., T]:
+        @functools.wraps(fn)
+        def inner(*args: Any, **kwargs: Any) -> T:
+            try:
+                return fn(*args, **kwargs)
+            except (*USER_ERRORS, OmegaConfBaseException, HydraException) as err:
+                if os.environ.get("HYDRA_FULL_ERROR") == "1":
+                    raise
+                print(f"{prog}: error: {err}", file=sys.stderr)
+                raise SystemExit(2) from err
+
+        return inner
+
+    return wrap

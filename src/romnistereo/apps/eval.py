@@ -13,67 +13,22 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from pathlib import Path
 from typing import Any
 
 import hydra
-import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
-from torch import nn
-from torch.utils.data import DataLoader
 
-from romnistereo.apps.common import config_path, register_resolvers
+from romnistereo.apps.common import config_path, guard_outputs, load_from_config, register_resolvers, report_errors
 from romnistereo.atomic import write_text
-from romnistereo.apps.inference import (
-    InferenceError,
-    InferenceSpec,
-    config_frames,
-    guard_outputs,
-    load_from_config,
-    num_loader_workers,
-    options_for,
-    report_errors,
-)
-from romnistereo.data.datamodule import collate
-from romnistereo.data.omnimvs import DEFAULT_GT_FMT, OmniMVSDataset
-from romnistereo.data.splits import format_frames
-from romnistereo.formats import DataFileError
-from romnistereo.geometry import load_rig
-from romnistereo.metrics import OmniMVSMetrics, metrics_table
+from romnistereo.data.omnimvs import OmniMVSDataset
+from romnistereo.inference import InferenceError, InferenceSpec, evaluate, folder_dataset
+from romnistereo.metrics import metrics_table
 
 log = logging.getLogger(__name__)
 
 METRICS_FILE = "metrics.json"
-
-
-def folder_dataset(root: str | os.PathLike, spec: InferenceSpec) -> tuple[str, OmniMVSDataset]:
-    """``(folder name, dataset)`` of every frame of an OmniMVS-layout folder that has a GT file.
-
-    Raises:
-        DataFileError: no such folder, or no frame with GT (the message names the GT folder looked in).
-    """
-    path = Path(root).expanduser()
-    if not path.is_dir():
-        raise DataFileError(f"{path}: input_dir is not a folder; pass a dataset folder holding config.yaml")
-    if not (path / "config.yaml").is_file():
-        raise DataFileError(f"{path / 'config.yaml'}: not found; input_dir must be an OmniMVS-layout folder")
-    rig = load_rig(path)
-    gt_fmt = str(rig.dataset.get("gt_depth_fmt", DEFAULT_GT_FMT))
-    width = spec.equirect_size[1]
-    frames = config_frames(path)
-    with_gt = [f for f in frames if (path / (gt_fmt % (width, f))).is_file()]
-    if not with_gt:
-        present = sorted(p.name for p in path.glob("omnidepth_gt_*") if p.is_dir())
-        hint = f" (found {', '.join(present)}: set data.equirect_size=[H,W] to match)" if present else ""
-        raise DataFileError(
-            f"{path}: no ground-truth file for any of its frames {format_frames(frames)} (looked for "
-            f"{path / (gt_fmt % (width, frames[0] if frames else 0))} and the like){hint}; romni-eval needs GT, "
-            "romni-predict runs without"
-        )
-    name = path.resolve().name
-    return name, OmniMVSDataset(path, with_gt, options_for(spec, require_gt=True), name=name)
 
 
 def config_datasets(cfg: DictConfig, spec: InferenceSpec) -> list[tuple[str, OmniMVSDataset]]:
@@ -95,25 +50,6 @@ def config_datasets(cfg: DictConfig, spec: InferenceSpec) -> list[tuple[str, Omn
         dm.setup("test")
         sets = list(dm.datasets("test"))
     return [(ds.name, ds) for ds in sets]
-
-
-@torch.no_grad()
-def evaluate(
-    net: nn.Module, dataset: OmniMVSDataset, spec: InferenceSpec, cache_dir: str | os.PathLike | None,
-    batch_size: int = 1, num_workers: int | None = 0,
-) -> dict[str, float]:
-    """The OmniMVS metrics of ``net`` over every frame of ``dataset`` (percent; see :class:`OmniMVSMetrics`)."""
-    device = next(net.parameters()).device
-    grids = dataset.sweep_grids(cache_dir).to(device)
-    metric = OmniMVSMetrics(spec.num_invdepth)
-    workers = num_loader_workers(num_workers)
-    loader = DataLoader(dataset, batch_size=max(1, int(batch_size)), shuffle=False, num_workers=workers,
-                        collate_fn=collate, pin_memory=device.type == "cuda")
-    for i, batch in enumerate(loader):
-        pred = net(batch["images"].to(device, non_blocking=True), grids, iters=spec.iters, test_mode=True)
-        metric.update(pred[:, 0].cpu(), batch["gt"], batch["valid"])
-        log.info("%s: %d / %d frames", dataset.name, min((i + 1) * loader.batch_size, len(dataset)), len(dataset))
-    return {k: float(v) for k, v in metric.compute().items()}
 
 
 def write_json(path: Path, payload: Any) -> None:

@@ -20,8 +20,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from romnistereo.apps.common import config_path, register_launchers, register_resolvers
-from romnistereo.apps.inference import USER_ERRORS, report_errors
+from romnistereo.apps.common import USER_ERRORS, config_path, register_launchers, register_resolvers, report_errors
 from romnistereo.training.lineage import newest_checkpoint, run_dir_of
 from romnistereo.training.resume import resume_arguments
 from romnistereo.training.run import Launch, is_child_process, train

@@ -1,5 +1,5 @@
-"""What ``romni-eval`` and ``romni-predict`` share: loading a network for inference, the sweep it was trained with,
-and the guards and error reporting of the two apps.
+"""A trained network for inference: the network of a checkpoint and the sweep it runs with, its OmniMVS metrics
+over a dataset (``romni-eval``) and its per-frame prediction files (``romni-predict``).
 
 Checkpoints are either ours (a Lightning ``.ckpt``: the network config in ``hyper_parameters.net``, the training
 data's sizes in ``hyper_parameters.data_spec``, weights under ``state_dict`` as ``net.*``), a run folder holding one
@@ -9,34 +9,35 @@ data's sizes in ``hyper_parameters.data_spec``, weights under ``state_dict`` as 
 
 from __future__ import annotations
 
-import functools
 import logging
 import os
 import pickle
-import sys
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, TypeVar
 
+import numpy as np
 import torch
-from hydra.errors import HydraException
-from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
 from torch import nn
+from torch.utils.data import DataLoader
 
 from romnistereo.accel import BACKENDS, accelerate
-from romnistereo.data.io import DataFileError
+from romnistereo.data.datamodule import collate
 from romnistereo.data.loading import default_num_workers
-from romnistereo.data.omnimvs import OmniMVSOptions
-from romnistereo.geometry import ConfigError, SweepSpec, load_rig
+from romnistereo.data.omnimvs import DEFAULT_GT_FMT, OmniMVSDataset, OmniMVSOptions
+from romnistereo.data.splits import format_frames
+from romnistereo.formats import DataFileError, write_image, write_invdepth
+from romnistereo.geometry import ConfigError, InvDepthScale, SweepSpec, load_or_build_sweep_grids, load_rig
+from romnistereo.metrics import OmniMVSMetrics
 from romnistereo.model.official import (
     CheckpointMismatchError,
     build_model_from_checkpoint,
     load_state_dict_checked,
 )
-from romnistereo.training.lineage import RunFolderError, read_lightning_state, resolve_checkpoint
+from romnistereo.training.lineage import read_lightning_state, resolve_checkpoint
 from romnistereo.training.network import build_network
+from romnistereo.visualize import DEFAULT_MAX_DEPTH, colorize_invdepth, point_cloud, render_panorama, write_ply
 
 log = logging.getLogger(__name__)
 
@@ -49,21 +50,6 @@ T = TypeVar("T")
 
 class InferenceError(ValueError):
     """A request the inference apps cannot serve (missing argument, bad size); the message says what to pass."""
-
-
-class OutputExistsError(FileExistsError):
-    """An output that would overwrite earlier results; the message names the files and ``overwrite=true``."""
-
-
-#: Errors of the user's input: the apps print the message alone (no traceback) and exit with status 2.
-USER_ERRORS: tuple[type[BaseException], ...] = (
-    InferenceError,
-    OutputExistsError,
-    RunFolderError,
-    DataFileError,
-    ConfigError,
-    CheckpointMismatchError,
-)
 
 
 @dataclass(frozen=True)
@@ -256,61 +242,120 @@ def load_for_inference(
     return net, spec
 
 
-def load_from_config(cfg: DictConfig) -> tuple[nn.Module, InferenceSpec]:
-    """:func:`load_for_inference` with the apps' keys: ``ckpt_path``, ``device``, ``model.iters`` and the
-    ``data.equirect_size`` / ``data.num_invdepth`` / ``data.phi_deg`` overrides (null: the checkpoint's)."""
-    return load_for_inference(
-        require(cfg, "ckpt_path", "a run folder, one of our .ckpt files or an official .pth"),
-        device=cfg.get("device"),
-        iters=OmegaConf.select(cfg, "model.iters", default=None),
-        equirect_size=OmegaConf.select(cfg, "data.equirect_size", default=None),
-        num_invdepth=OmegaConf.select(cfg, "data.num_invdepth", default=None),
-        phi_deg=OmegaConf.select(cfg, "data.phi_deg", default=None),
-        backend=str(OmegaConf.select(cfg, "model.backend", default="auto")),
-    )
-
-
-def require(cfg: DictConfig, key: str, what: str) -> Any:
-    """``cfg[key]``, or an :class:`InferenceError` saying how to pass it when it is missing (``???``) or null."""
-    if OmegaConf.is_missing(cfg, key) or cfg.get(key) in (None, ""):
-        raise InferenceError(f"{key} is required: pass {key}=<{what}> on the command line")
-    return cfg[key]
-
-
-def guard_outputs(paths: Iterable[Path], overwrite: bool) -> None:
-    """Refuse to replace existing result files unless ``overwrite``."""
-    existing = [p for p in paths if p.exists()]
-    if existing and not overwrite:
-        shown = ", ".join(str(p) for p in existing[:5]) + (f" (+{len(existing) - 5} more)" if len(existing) > 5 else "")
-        raise OutputExistsError(
-            f"{len(existing)} output file(s) already exist: {shown}; pick another output_dir or pass overwrite=true "
-            "to replace them"
-        )
-
-
 def num_loader_workers(value: int | None) -> int:
     """DataLoader processes: the value given, else :func:`~romnistereo.data.loading.default_num_workers` (the CPUs
     this process may use, ``SLURM_CPUS_PER_TASK`` under SLURM)."""
     return default_num_workers() if value is None else max(0, int(value))
 
 
-def report_errors(prog: str) -> Callable[[Callable[..., T]], Callable[..., T]]:
-    """Decorate an app's Hydra task: user errors print ``prog: error: message`` (no traceback) and exit 2.
+def folder_dataset(root: str | os.PathLike, spec: InferenceSpec) -> tuple[str, OmniMVSDataset]:
+    """``(folder name, dataset)`` of every frame of an OmniMVS-layout folder that has a GT file.
 
-    Hydra would otherwise print its own partial traceback; ``HYDRA_FULL_ERROR=1`` still shows everything.
+    Raises:
+        DataFileError: no such folder, or no frame with GT (the message names the GT folder looked in).
     """
+    path = Path(root).expanduser()
+    if not path.is_dir():
+        raise DataFileError(f"{path}: input_dir is not a folder; pass a dataset folder holding config.yaml")
+    if not (path / "config.yaml").is_file():
+        raise DataFileError(f"{path / 'config.yaml'}: not found; input_dir must be an OmniMVS-layout folder")
+    rig = load_rig(path)
+    gt_fmt = str(rig.dataset.get("gt_depth_fmt", DEFAULT_GT_FMT))
+    width = spec.equirect_size[1]
+    frames = config_frames(path)
+    with_gt = [f for f in frames if (path / (gt_fmt % (width, f))).is_file()]
+    if not with_gt:
+        present = sorted(p.name for p in path.glob("omnidepth_gt_*") if p.is_dir())
+        hint = f" (found {', '.join(present)}: set data.equirect_size=[H,W] to match)" if present else ""
+        raise DataFileError(
+            f"{path}: no ground-truth file for any of its frames {format_frames(frames)} (looked for "
+            f"{path / (gt_fmt % (width, frames[0] if frames else 0))} and the like){hint}; romni-eval needs GT, "
+            "romni-predict runs without"
+        )
+    name = path.resolve().name
+    return name, OmniMVSDataset(path, with_gt, options_for(spec, require_gt=True), name=name)
 
-    def wrap(fn: Callable[..., T]) -> Callable[..., T]:
-        @functools.wraps(fn)
-        def inner(*args: Any, **kwargs: Any) -> T:
-            try:
-                return fn(*args, **kwargs)
-            except (*USER_ERRORS, OmegaConfBaseException, HydraException) as err:
-                if os.environ.get("HYDRA_FULL_ERROR") == "1":
-                    raise
-                print(f"{prog}: error: {err}", file=sys.stderr)
-                raise SystemExit(2) from err
 
-        return inner
+@torch.no_grad()
+def evaluate(
+    net: nn.Module, dataset: OmniMVSDataset, spec: InferenceSpec, cache_dir: str | os.PathLike | None,
+    batch_size: int = 1, num_workers: int | None = 0,
+) -> dict[str, float]:
+    """The OmniMVS metrics of ``net`` over every frame of ``dataset`` (percent; see :class:`OmniMVSMetrics`)."""
+    device = next(net.parameters()).device
+    grids = dataset.sweep_grids(cache_dir).to(device)
+    metric = OmniMVSMetrics(spec.num_invdepth)
+    workers = num_loader_workers(num_workers)
+    loader = DataLoader(dataset, batch_size=max(1, int(batch_size)), shuffle=False, num_workers=workers,
+                        collate_fn=collate, pin_memory=device.type == "cuda")
+    for i, batch in enumerate(loader):
+        pred = net(batch["images"].to(device, non_blocking=True), grids, iters=spec.iters, test_mode=True)
+        metric.update(pred[:, 0].cpu(), batch["gt"], batch["valid"])
+        log.info("%s: %d / %d frames", dataset.name, min((i + 1) * loader.batch_size, len(dataset)), len(dataset))
+    return {k: float(v) for k, v in metric.compute().items()}
 
-    return wrap
+
+#: Per-frame output names, formatted with the frame number.
+OUTPUT_PATTERNS = ("{frame:05d}_invdepth.tiff", "{frame:05d}_invdepth.png", "{frame:05d}_pano.png", "{frame:05d}.ply")
+
+
+def output_paths(out_dir: Path, frame: int) -> list[Path]:
+    """The four files written for ``frame`` (order of :data:`OUTPUT_PATTERNS`)."""
+    return [out_dir / p.format(frame=frame) for p in OUTPUT_PATTERNS]
+
+
+def check_frames_exist(root: Path, frames: Sequence[int]) -> None:
+    """Every requested frame must have its four images; the error names the missing frames and a file of each."""
+    rig = load_rig(root)
+    img_fmt = str(rig.dataset["img_fmt"])
+    missing: list[int] = []
+    example: list[str] = []
+    for f in frames:
+        absent = [root / (img_fmt % (cam, f)) for cam in range(1, 5) if not (root / (img_fmt % (cam, f))).is_file()]
+        if absent:
+            missing.append(f)
+            if len(example) < 3:
+                example.append(str(absent[0]))
+    if missing:
+        try:
+            known = format_frames(config_frames(root))
+        except Exception:  # noqa: BLE001 - only for the hint
+            known = "?"
+        raise DataFileError(
+            f"{root}: frame(s) {format_frames(missing)} not found (no {', '.join(example)}); the folder's config.yaml "
+            f"lists frames {known} with images '{img_fmt}'"
+        )
+
+
+@torch.no_grad()
+def predict_frames(net: nn.Module, spec: InferenceSpec, input_dir: Path, frames: Sequence[int], out_dir: Path,
+                   cache_dir: str | os.PathLike | None, batch_size: int = 1, num_workers: int | None = 0,
+                   max_depth: float = DEFAULT_MAX_DEPTH) -> list[Path]:
+    """Write the four files of :data:`OUTPUT_PATTERNS` for every frame of ``input_dir`` in ``frames``; the files.
+
+    ``max_depth`` (m) bounds the point cloud; the sweep grids of the folder's rig are cached under ``cache_dir``.
+    """
+    device = next(net.parameters()).device
+    ds = OmniMVSDataset(input_dir, list(frames), options_for(spec, require_gt=False, return_raw=True),
+                        name=input_dir.resolve().name)
+    grids = load_or_build_sweep_grids(ds.rig, ds.spec, cache_dir).to(device)
+    scale = InvDepthScale(spec.num_invdepth, ds.rig.min_depth)
+    loader = DataLoader(ds, batch_size=max(1, int(batch_size)), shuffle=False, collate_fn=collate,
+                        num_workers=num_loader_workers(num_workers), pin_memory=device.type == "cuda")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    for batch in loader:
+        index = net(batch["images"].to(device, non_blocking=True), grids, iters=spec.iters, test_mode=True)
+        for i, frame in enumerate(batch["frame"]):
+            frame = int(frame)
+            tiff, png, pano_png, ply = output_paths(out_dir, frame)
+            invdepth = scale.to_invdepth(index[i, 0].double().cpu().numpy()).astype(np.float32)  # [H, W] 1/m
+            write_invdepth(tiff, invdepth)
+            write_image(png, colorize_invdepth(invdepth, scale.max_invdepth))
+            pano = render_panorama(batch["raw_images"][i].numpy(), invdepth, ds.rig, spec.phi_deg)
+            write_image(pano_png, pano)
+            points, colors = point_cloud(invdepth, pano, spec.phi_deg, max_depth=max_depth)
+            write_ply(ply, points, colors)
+            written += [tiff, png, pano_png, ply]
+            log.info("frame %d: %d points -> %s", frame, len(points), out_dir)
+    return written
