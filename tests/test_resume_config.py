@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from romnistereo.apps.train import resume_argument
 from romnistereo.training.lineage import RunFolderError
 from romnistereo.training.resume import check_resume_config, config_differences, record_resume, resume_arguments
 
@@ -35,6 +36,22 @@ def test_resume_composes_the_runs_own_command_line(tmp_path: Path) -> None:
     assert resume_arguments(["-cn", "train", f"resume={run}"], run)[:4] == ["--config-dir", "/work/sweeps", "-cn",
                                                                            "train"]
     assert resume_arguments(["-m", f"resume={run},{run}"], run) == ["-m", f"resume={run},{run}"]
+
+
+def test_the_resume_argument_is_checked_before_hydra_and_named_for_a_single_run(tmp_path: Path) -> None:
+    ckpt = tmp_path / "last.ckpt"
+    ckpt.write_bytes(b"")
+    gone = tmp_path / "gone"
+    assert resume_argument(["seed=1"]) is None
+    assert resume_argument([f"resume={ckpt}", "seed=1"]) == str(ckpt)
+    assert resume_argument([f"resume={ckpt}", "resume=null"]) is None  # the last value counts
+    with pytest.raises(RunFolderError, match=f"{gone}: no such run folder or checkpoint file"):
+        resume_argument([f"resume={gone}"])
+    # A multirun resumes no single run, but each value is checked; a sweep over values is left to its jobs.
+    assert resume_argument(["-m", f"resume={ckpt}"]) is None
+    with pytest.raises(RunFolderError, match=str(gone)):
+        resume_argument(["--multirun", f"resume={gone}"])
+    assert resume_argument(["-m", f"resume={gone},{ckpt}"]) is None
 
 
 def test_a_run_without_its_hydra_files_cannot_resume(tmp_path: Path) -> None:
