@@ -1,29 +1,51 @@
-"""What the Hydra apps share: where the configs are, run-folder resolvers (SLURM-aware), checkpoint lookup."""
+"""What the Hydra apps share: where the configs are, the run-folder resolvers (SLURM-aware), the launcher plugin,
+the inference apps' keys and output guard, and the one-line report of the user's errors."""
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import os
-from collections.abc import Callable
+import sys
+from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import Any, TypeVar
 
-import yaml
-from hydra.errors import CompactHydraException
-from omegaconf import OmegaConf
-from omegaconf.errors import InterpolationResolutionError
+from hydra.errors import CompactHydraException, HydraException
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import InterpolationResolutionError, OmegaConfBaseException
+from torch import nn
 
+from romnistereo.data.io import DataFileError
 from romnistereo.data.loading import available_cpus
-from romnistereo.training.lineage import (
-    RUN_CONFIG,
-    RunFolderError,
-    newest_checkpoint,
-    resolve_checkpoint,
-    run_dir_of,
-)
+from romnistereo.geometry import ConfigError
+from romnistereo.inference import InferenceError, InferenceSpec, load_for_inference
+from romnistereo.model.official import CheckpointMismatchError
+from romnistereo.training.lineage import RunFolderError, newest_checkpoint, run_dir_of
+from romnistereo.training.liveness import RunLockedError
+from romnistereo.training.slurm import slurm_job_tag, slurm_restart_count
 
 #: The package holding the Hydra configs: the project's conf/ folder, installed under this name by the wheel and by
 #: the editable install alike (see setup.py).
 CONF_PACKAGE = "romnistereo.conf"
+
+T = TypeVar("T")
+
+
+class OutputExistsError(FileExistsError):
+    """An output that would overwrite earlier results; the message names the files and ``overwrite=true``."""
+
+
+#: Errors of the user's input: the apps print the message alone (no traceback) and exit with status 2.
+USER_ERRORS: tuple[type[BaseException], ...] = (
+    InferenceError,
+    OutputExistsError,
+    RunFolderError,
+    DataFileError,
+    ConfigError,
+    CheckpointMismatchError,
+    RunLockedError,
+)
 
 
 def config_path() -> str:
@@ -41,70 +63,6 @@ def config_path() -> str:
             "(pip install -e . in its checkout, or pip install the wheel)"
         )
     return f"pkg://{CONF_PACKAGE}"
-
-
-def latest_finished_run(runs_dir: str | os.PathLike, task_name: str, seed: int | None = None) -> Path:
-    """The newest run folder of ``task_name`` under ``runs_dir`` that finished (has metrics.json and last.ckpt);
-    with ``seed``, the newest of those whose ``config.yaml`` has that seed.
-
-    Sweeps use it so that a finetune job finds its pretrain parent without hand-editing (``latest:<task_name>``,
-    ``latest:<task_name>:seed=<n>``).
-    """
-    base = Path(runs_dir).expanduser() / task_name
-    candidates = [p.parent.parent for p in base.glob("**/checkpoints/last.ckpt") if (p.parent.parent / "metrics.json").is_file()]
-    if seed is not None:
-        candidates = [p for p in candidates if _run_seed(p) == seed]
-    if not candidates:
-        which = f"'{task_name}' run" + ("" if seed is None else f" with seed={seed}")
-        raise RunFolderError(
-            f"{base}: no finished {which} (a folder with checkpoints/last.ckpt and metrics.json); "
-            f"run that stage first or pass init_from=<checkpoint or run folder>"
-        )
-    return max(candidates, key=lambda p: (p / "metrics.json").stat().st_mtime)
-
-
-def _run_seed(run_dir: Path) -> int | None:
-    config = run_dir / RUN_CONFIG
-    if not config.is_file():
-        return None
-    seed = (yaml.safe_load(config.read_text()) or {}).get("seed")
-    return int(seed) if seed is not None else None
-
-
-def resolve_init_source(source: str, runs_dir: str | os.PathLike) -> Path:
-    """``latest:<task>`` / ``latest:<task>:seed=<n>`` -> that task's newest finished run folder (of that seed);
-    anything else is a path."""
-    text = str(source)
-    if text.startswith("latest:"):
-        task, _, option = text.split(":", 1)[1].partition(":")
-        if not option:
-            return latest_finished_run(runs_dir, task)
-        key, _, value = option.partition("=")
-        if key != "seed" or not value.strip().lstrip("-").isdigit():
-            raise RunFolderError(f"init_from={text}: expected latest:<task> or latest:<task>:seed=<whole number>")
-        return latest_finished_run(runs_dir, task, seed=int(value))
-    return Path(text).expanduser()
-
-
-def slurm_job_tag() -> str | None:
-    """``slurm_<job id>`` (``slurm_<array job id>_<task id>`` for an array task) when this process is a SLURM batch
-    task (what Lightning's ``SLURMEnvironment`` detects: ``SLURM_NTASKS`` set, the job not named 'bash' or
-    'interactive'); None otherwise. A requeued job keeps its id, so its run folder survives the requeue."""
-    env = os.environ
-    if "SLURM_NTASKS" not in env or env.get("SLURM_JOB_NAME") in ("bash", "interactive"):
-        return None
-    if env.get("SLURM_ARRAY_JOB_ID") and env.get("SLURM_ARRAY_TASK_ID"):
-        return f"slurm_{env['SLURM_ARRAY_JOB_ID']}_{env['SLURM_ARRAY_TASK_ID']}"
-    job = env.get("SLURM_JOB_ID")
-    return f"slurm_{job}" if job else None
-
-
-def slurm_restart_count() -> int:
-    """How often SLURM has restarted (requeued) this job: ``SLURM_RESTART_COUNT``, 0 outside SLURM."""
-    try:
-        return int(os.environ.get("SLURM_RESTART_COUNT", "0") or 0) if slurm_job_tag() else 0
-    except ValueError:
-        return 0
 
 
 def _unset(resume: object) -> bool:
@@ -201,3 +159,57 @@ def register_resolvers() -> None:
     for name, fn in resolvers.items():
         if not OmegaConf.has_resolver(name):
             OmegaConf.register_new_resolver(name, fn, use_cache=True)
+
+
+def load_from_config(cfg: DictConfig) -> tuple[nn.Module, InferenceSpec]:
+    """:func:`load_for_inference` with the apps' keys: ``ckpt_path``, ``device``, ``model.iters`` and the
+    ``data.equirect_size`` / ``data.num_invdepth`` / ``data.phi_deg`` overrides (null: the checkpoint's)."""
+    return load_for_inference(
+        require(cfg, "ckpt_path", "a run folder, one of our .ckpt files or an official .pth"),
+        device=cfg.get("device"),
+        iters=OmegaConf.select(cfg, "model.iters", default=None),
+        equirect_size=OmegaConf.select(cfg, "data.equirect_size", default=None),
+        num_invdepth=OmegaConf.select(cfg, "data.num_invdepth", default=None),
+        phi_deg=OmegaConf.select(cfg, "data.phi_deg", default=None),
+        backend=str(OmegaConf.select(cfg, "model.backend", default="auto")),
+    )
+
+
+def require(cfg: DictConfig, key: str, what: str) -> Any:
+    """``cfg[key]``, or an :class:`InferenceError` saying how to pass it when it is missing (``???``) or null."""
+    if OmegaConf.is_missing(cfg, key) or cfg.get(key) in (None, ""):
+        raise InferenceError(f"{key} is required: pass {key}=<{what}> on the command line")
+    return cfg[key]
+
+
+def guard_outputs(paths: Iterable[Path], overwrite: bool) -> None:
+    """Refuse to replace existing result files unless ``overwrite``."""
+    existing = [p for p in paths if p.exists()]
+    if existing and not overwrite:
+        shown = ", ".join(str(p) for p in existing[:5]) + (f" (+{len(existing) - 5} more)" if len(existing) > 5 else "")
+        raise OutputExistsError(
+            f"{len(existing)} output file(s) already exist: {shown}; pick another output_dir or pass overwrite=true "
+            "to replace them"
+        )
+
+
+def report_errors(prog: str) -> Callable[[Callable[..., T]], Callable[..., T]]:
+    """Decorate an app's Hydra task: user errors print ``prog: error: message`` (no traceback) and exit 2.
+
+    Hydra would otherwise print its own partial traceback; ``HYDRA_FULL_ERROR=1`` still shows everything.
+    """
+
+    def wrap(fn: Callable[..., T]) -> Callable[..., T]:
+        @functools.wraps(fn)
+        def inner(*args: Any, **kwargs: Any) -> T:
+            try:
+                return fn(*args, **kwargs)
+            except (*USER_ERRORS, OmegaConfBaseException, HydraException) as err:
+                if os.environ.get("HYDRA_FULL_ERROR") == "1":
+                    raise
+                print(f"{prog}: error: {err}", file=sys.stderr)
+                raise SystemExit(2) from err
+
+        return inner
+
+    return wrap
