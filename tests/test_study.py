@@ -117,7 +117,7 @@ def test_status_command_table_json_and_exit_status(runs: Path, capsys: pytest.Ca
     table = capsys.readouterr().out
     assert "FAILED" in table and "ValueError: loss is nan at step 12" in table and "MISSING" in table
     # interleaving's one finished seed (19.0 against 18.0) makes its row's mean not better either
-    assert "NOT BETTER THAN THE CONSTANT PREDICTOR: ablation row interleaving (mean of 1 run): omnithings MAE " \
+    assert "NOT BETTER THAN THE CONSTANT PREDICTOR:\n  ablation row interleaving (mean of 1 run): omnithings MAE " \
         "19.00 is not better than the constant predictor's 18.00" in table
     # a study whose cells all finished exits 0 (profile=real: the one run of that study)
     with pytest.raises(SystemExit) as exit_info:

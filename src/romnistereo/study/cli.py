@@ -67,9 +67,11 @@ def cmd_status(args: argparse.Namespace) -> int:
 def _launch_and_report(status: StudyStatus, plan_lines: list[str], run: callable) -> int:  # type: ignore[valid-type]
     for line in plan_lines:
         print(line)
+    from romnistereo.study.rounds import verdict_lines
+
     code = run()
     after = study_status(status.study)
-    print(status_table(after))
+    print("\n".join([status_table(after), *verdict_lines(after)]))
     return code if code else (0 if after.complete else 1)
 
 

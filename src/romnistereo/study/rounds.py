@@ -42,6 +42,8 @@ class Comparison:
     needed: SeedsNeeded | None
     #: Seconds of training the seeds still needed would take (both arms), from the study's run times.
     compute_s: float | None
+    #: The two-sided level the seeds needed are planned at.
+    alpha: float = ALPHA
 
     @property
     def text(self) -> str:
@@ -53,7 +55,7 @@ class Comparison:
         need = self.needed.text if self.needed is not None else "-"
         hours = f", about {self.compute_s / 3600:.1f} h of runs" if self.compute_s else ""
         return (f"{self.variant} - full = {self.diff:+.2f} {interval} ({p}; seeds {self.seeds[0]} and "
-                f"{self.seeds[1]}; seeds per arm to resolve at 95 %, power 0.8: {need}{hours})")
+                f"{self.seeds[1]}; seeds per arm to resolve at alpha {self.alpha:.3g}, power 0.8: {need}{hours})")
 
 
 def _metric_of(status: StudyStatus, metric: str | None) -> tuple[str, str]:
@@ -106,7 +108,7 @@ def comparisons(status: StudyStatus, metric: str | None = None, alpha: float = A
             continue
         mine = values.get(variant, [])
         if not mine or not full:
-            out.append(Comparison(variant, None, None, None, None, (len(mine), len(full)), None, None))
+            out.append(Comparison(variant, None, None, None, None, (len(mine), len(full)), None, None, alpha))
             continue
         interval = welch_interval(mine, full)
         sd_v = statistics.stdev(mine) if len(mine) > 1 else None
@@ -115,7 +117,7 @@ def comparisons(status: StudyStatus, metric: str | None = None, alpha: float = A
         more = 0 if needed.per_arm is None else max(0, needed.per_arm - len(mine)) + max(0, needed.per_arm - len(full))
         compute = more * mean_s if mean_s is not None and needed.per_arm is not None else None
         out.append(Comparison(variant, interval.diff, interval.low, interval.high, interval.p, (len(mine), len(full)),
-                              needed, compute))
+                              needed, compute, alpha))
     return f"{dataset}/{name}", out
 
 

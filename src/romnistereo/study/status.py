@@ -242,7 +242,7 @@ def status_table(status: StudyStatus, columns: Iterable[str] | None = None) -> s
                  (" - complete" if status.complete else " - not complete"))
     flags = row_flags(status)
     if flags:
-        lines.append("NOT BETTER THAN THE CONSTANT PREDICTOR: " + "; ".join(flags))
+        lines += ["NOT BETTER THAN THE CONSTANT PREDICTOR:", *(f"  {f}" for f in flags)]
     if status.others:
         lines.append(f"{len(status.others)} run(s) of {status.study.config_name} with other fixed overrides are not "
                      "part of this study (romni-study status <their folder> shows theirs)")
