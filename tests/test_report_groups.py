@@ -193,3 +193,14 @@ def test_a_cell_launched_twice_counts_once_the_newest_run(tmp_path: Path) -> Non
     assert doc["ablation"]["full"]["omnithings"]["MAE"]["mean"] == pytest.approx((3.0 + 5.0) / 2 + 3)
     assert any(f"{newer.resolve()} counts, {older.resolve()} does not" in w for w in doc["warnings"])
     assert {r["path"]: r["status"] for r in doc["runs"]}[str(older.resolve())] == "duplicate"
+
+
+def test_a_resumed_run_is_not_a_config_difference(tmp_path: Path) -> None:
+    resumed = make_run(tmp_path / "runs", "0", variant="full", seed=0, metrics=metrics_for(1.0))
+    make_run(tmp_path / "runs", "1", variant="full", seed=1, metrics=metrics_for(2.0))
+    config = yaml.safe_load((resumed / "config.yaml").read_text())
+    config["resumes"] = [{"how": "resume", "step": 69, "changed": {"logger.csv.version": {"run": "", "now": "r"}}}]
+    (resumed / "config.yaml").write_text(yaml.safe_dump(config))
+    table = build_tables(collect([tmp_path / "runs"]))[0]
+    assert not [w for w in table.warnings if "resumes" in w]
+    assert [r.n for r in table.rows if r.key == "full"] == [2]

@@ -40,7 +40,7 @@ ABLATION, MAIN = "ablation", "main"
 #: Config keys that legitimately differ between the runs of one table (the swept keys and per-run bookkeeping).
 IGNORED_KEYS = ("variant", "variant_detail", "model.base_channel", "stage",
                 "seed", "data.seed", "paths", "task_name", "group", "tags",
-                "lineage", "run_name", "code", "resume", "overwrite", "init_from",
+                "lineage", "run_name", "code", "resume", "resumes", "overwrite", "init_from",
                 # derived from trainer / data / module keys, which warn themselves; a row names its deviations
                 "recipe",
                 # the wandb logger's copies of run_name / tags / group / stage
