@@ -10,6 +10,7 @@ sleeps 1 s per step (``faults.SlowFirstAttempt``: longer than 90 s in all), the 
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -181,3 +182,34 @@ def test_a_job_that_cannot_requeue_stops_untested(tier: dict[str, object], tmp_p
             f"untested; continue it with romni-train resume={run_dir}") in line
     assert step <= saved < STEPS
     assert not (run_dir / "metrics.json").exists()
+
+
+def test_a_study_resumes_its_failed_cell_through_slurm(tier: dict[str, object]) -> None:
+    """sweeps/ablation.yaml through hydra/launcher=slurm with one cell failing: romni-study names it, and its resume
+    goes through SLURM again (the launcher of the study's runs) into a new folder, the failed one kept."""
+    sweeps = Path(__file__).resolve().parents[1] / "sweeps"
+    fixed = [*tier["train"], "logger=csv", "+callbacks.fault._target_=faults.CellFaults",  # type: ignore[misc]
+             "+callbacks.fault.variant=${variant}", "+callbacks.fault.seed=${seed}"]
+    launch = [_exe(), "-m", "--config-dir", str(sweeps), "--config-name", "ablation", "hydra/launcher=slurm",
+              "hydra.launcher.gpus_per_node=null", "hydra.launcher.cpus_per_task=1", "hydra.launcher.mem_gb=2",
+              "hydra.launcher.partition=debug", "hydra.launcher.timeout_min=10", *fixed, "variant=full", "seed=5,6"]
+    first = subprocess.run(launch, capture_output=True, text=True, timeout=420,
+                           env={**tier["env"], "ROMNI_FAIL_CELL": "full:6:3"})  # type: ignore[dict-item]
+    assert first.returncode != 0
+    args = [str(sweeps / "ablation.yaml"), *fixed, "variant=full", "seed=5,6"]
+    study = [sys.executable, "-m", "romnistereo.study.cli"]
+    status = subprocess.run([*study, "status", *args, "--json"], capture_output=True, text=True, timeout=120,
+                            env=tier["env"])  # type: ignore[arg-type]
+    cells = {c["cell"]["seed"]: c for c in json.loads(status.stdout)["cells"]}
+    assert {s: c["state"] for s, c in cells.items()} == {"5": "finished", "6": "failed"}, status.stdout[-3000:]
+    assert cells["6"]["detail"] == "RuntimeError: injected failure of full:6 at step 3"
+    resumed = subprocess.run([*study, "resume", *args], capture_output=True, text=True, timeout=420,
+                             env=tier["env"])  # type: ignore[arg-type]
+    assert resumed.returncode == 0, resumed.stdout[-3000:] + resumed.stderr[-3000:]
+    assert "hydra/launcher=slurm" in resumed.stdout
+    after = {c["cell"]["seed"]: c for c in json.loads(subprocess.run(
+        [*study, "status", *args, "--json"], capture_output=True, text=True, timeout=120,
+        env=tier["env"]).stdout)["cells"]}  # type: ignore[arg-type]
+    assert after["6"]["state"] == "finished" and after["6"]["run_dir"] != cells["6"]["run_dir"]
+    assert (Path(after["6"]["run_dir"]).parent / ".submitit").is_dir()  # submitted to SLURM, not run here
+    assert (Path(cells["6"]["run_dir"]) / "error.log").is_file()

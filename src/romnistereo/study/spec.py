@@ -36,6 +36,9 @@ RECORD = "study.yaml"
 _NOT_IDENTITY = frozenset({"resume", "overwrite"})
 
 Cell = tuple[tuple[str, str], ...]
+#: Hydra overrides of a launch that a later launch of the study does not repeat: the mode and the sweeper are the
+#: study's own, and a fixed sweep folder would put the new jobs into the numbered folders of the old ones.
+NOT_RELAUNCHED = ("hydra.mode", "hydra.sweeper", "hydra/sweeper", "hydra.sweep.", "hydra.run.")
 
 
 class StudyError(ValueError):
@@ -92,7 +95,7 @@ def split_overrides(overrides: Sequence[str], params: Mapping[str, Any] | None =
     for override in parse_overrides(overrides):
         key = key_of(override)
         if override.is_hydra_override():
-            if not key.startswith(("hydra.mode", "hydra.sweeper", "hydra/sweeper")):
+            if not key.startswith(NOT_RELAUNCHED):
                 hydra.append(override.input_line or normalized(override))
         elif override.is_sweep_override():
             swept[key] = tuple(override.sweep_string_iterator())
@@ -299,7 +302,7 @@ def read_job_files(run_dir: Path) -> JobFiles | None:
     return JobFiles(config_dir=Path(given[0]).resolve() if given else None,
                     config_name=str((doc.get("job") or {}).get("config_name") or ""),
                     overrides=tuple(overrides), launch=None if launch is None else tuple(launch),
-                    hydra=tuple(o for o in hydra if not o.startswith(("hydra.mode", "hydra.sweeper", "hydra/sweeper"))))
+                    hydra=tuple(o for o in hydra if not o.startswith(NOT_RELAUNCHED)))
 
 
 def run_cell(study: Study, files: JobFiles) -> Cell | None:
