@@ -188,7 +188,8 @@ def test_a_study_resumes_its_failed_cell_through_slurm(tier: dict[str, object]) 
     """sweeps/ablation.yaml through hydra/launcher=slurm with one cell failing: romni-study names it, and its resume
     goes through SLURM again (the launcher of the study's runs) into a new folder, the failed one kept."""
     sweeps = Path(__file__).resolve().parents[1] / "sweeps"
-    fixed = [*tier["train"], "logger=csv", "+callbacks.fault._target_=faults.CellFaults",  # type: ignore[misc]
+    fixed = [*tier["train"], "trainer=cpu", "precision=fp32", "logger=csv",  # type: ignore[misc]
+             "+callbacks.fault._target_=faults.CellFaults",
              "+callbacks.fault.variant=${variant}", "+callbacks.fault.seed=${seed}"]
     launch = [_exe(), "-m", "--config-dir", str(sweeps), "--config-name", "ablation", "hydra/launcher=slurm",
               "hydra.launcher.gpus_per_node=null", "hydra.launcher.cpus_per_task=1", "hydra.launcher.mem_gb=2",
