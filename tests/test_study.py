@@ -29,7 +29,7 @@ FIXED = ["profile=synthetic"]
 
 
 def write_job(folder: Path, variant: str, seed: int, fixed: list[str] = FIXED, state: str = FINISHED,
-              omnithings: float = 5.0, constant: float = 18.0, step: int = 40) -> Path:
+              omnithings: float = 5.0, constant: float = 18.0, step: int = 40, requeues: int = 0) -> Path:
     """A run folder of sweeps/ablation.yaml as a multirun job leaves it (``.hydra/`` files, config, results)."""
     folder.mkdir(parents=True)
     (folder / ".hydra").mkdir()
@@ -44,7 +44,8 @@ def write_job(folder: Path, variant: str, seed: int, fixed: list[str] = FIXED, s
         "model": {"base_channel": 4, "volume_generator": VARIANT_MODELS[variant][0],
                   "context": {"_target_": f"romnistereo.model.{VARIANT_MODELS[variant][1]}", "_partial_": True}},
         "data": {"test_sets": ["omnithings"]}, "trainer": {"max_epochs": -1},
-        "paths": {"runs_dir": str(folder.parents[2])}}))
+        "paths": {"runs_dir": str(folder.parents[2])},
+        **({"resumes": [{"how": "requeue", "step": 10 * i} for i in range(requeues)]} if requeues else {})}))
     if state in (KILLED, FAILED, FINISHED):
         (folder / "checkpoints").mkdir()
         torch.save({"global_step": step}, folder / "checkpoints" / "last.ckpt")
@@ -70,7 +71,7 @@ def two_variants(runs: Path) -> tuple[list[str], dict[str, Path]]:
     folders = {
         "full-0": write_job(sweep / "0", "full", 0),
         "full-1": write_job(sweep / "1", "full", 1, state=FAILED),
-        "full-2": write_job(sweep / "2", "full", 2, state=KILLED, step=37),
+        "full-2": write_job(sweep / "2", "full", 2, state=KILLED, step=37, requeues=2),
         "interleaving-0": write_job(sweep / "3", "interleaving", 0, omnithings=19.0),
         "interleaving-1": write_job(sweep / "4", "interleaving", 1, state=RUNNING),
         # another study: the same config with other fixed overrides
@@ -93,6 +94,8 @@ def test_status_names_each_cells_state_and_why(runs: Path) -> None:
     assert states["full", "1"].run.detail == "ValueError: loss is nan at step 12"
     assert states["full", "1"].run.log == folders["full-1"] / "error.log"
     assert states["full", "2"].run.step == 37 and states["full", "2"].resumable
+    assert states["full", "2"].run.detail == "stopped without an error; newest checkpoint last.ckpt at step 37 " \
+        "(preempted: SLURM requeued it 2 times before)"
     # 19.0 against the constant predictor's 18.0: flagged
     assert states["interleaving", "0"].not_better == ["omnithings"] and states["full", "0"].not_better == []
     assert status.totals == {FINISHED: 2, RUNNING: 1, FAILED: 1, KILLED: 1, MISSING: 1}

@@ -112,6 +112,9 @@ def read_attempt(path: Path) -> Attempt:
         detail = f"stopped without an error; newest checkpoint {checkpoint.name} at step {step}"
     except (RunFolderError, OSError, KeyError, RuntimeError):
         step, detail = None, "stopped without an error before its first checkpoint"
+    requeues = sum(1 for r in record.config.get("resumes") or [] if isinstance(r, dict) and r.get("how") == "requeue")
+    if requeues:
+        detail += f" (preempted: SLURM requeued it {requeues} time{'s' if requeues > 1 else ''} before)"
     return Attempt(path, KILLED, detail, started, record, step=step)
 
 
