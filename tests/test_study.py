@@ -347,3 +347,18 @@ def test_until_resolved_stops_at_max_seeds_and_keeps_its_plan(runs: Path, capsys
     assert "look 1 of 1 stands" in capsys.readouterr().out
     with pytest.raises(StudyError, match="planned with --max-seeds 3"):
         until_resolved(study_from_config(SWEEPS, "ablation", args), max_seeds=9)
+
+
+def test_study_report_leads_with_the_cells(runs: Path, tmp_path: Path) -> None:
+    overrides, _ = two_variants(runs)
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["report", str(SWEEPS / "ablation.yaml"), *overrides, "--out", str(tmp_path / "report")])
+    assert exit_info.value.code == 0
+    page = (tmp_path / "report" / "index.html").read_text()
+    status = page[page.index('id="status"'):page.index("</section>", page.index('id="status"'))]
+    assert "6 cells" in status and "not complete" in status
+    assert 'data-cell-count="missing">1 missing' in status and 'data-cell-count="failed">1 failed' in status
+    assert "variant=interleaving seed=2" in status and "ValueError: loss is nan at step 12" in status
+    doc = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert doc["study"]["totals"]["killed"] == 2 and not doc["study"]["complete"]
+    assert len(doc["runs"]) == 5  # the study's five runs; the run of another study is not reported

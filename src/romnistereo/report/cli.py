@@ -17,7 +17,7 @@ import json
 import math
 import sys
 import webbrowser
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -122,8 +122,9 @@ def _run_summary(run: RunRecord) -> dict[str, object]:
 
 
 def build_report(paths: Sequence[str | Path], out: str | Path, overwrite: bool = False,
-                 title: str = DEFAULT_TITLE) -> Report:
-    """Collect the runs under ``paths`` and write the report files into ``out``.
+                 title: str = DEFAULT_TITLE, study: Mapping[str, Any] | None = None) -> Report:
+    """Collect the runs under ``paths`` and write the report files into ``out``; ``study``: the cells of the study
+    the runs belong to (``romni-study report``), shown first on the page and kept as ``study`` in report.json.
 
     Raises:
         ReportError: ``out`` is a non-empty folder (without ``overwrite``) or a file, a path does not exist, or
@@ -170,6 +171,8 @@ def build_report(paths: Sequence[str | Path], out: str | Path, overwrite: bool =
                 "groups": [{**g.group.document(), **numbers(g)} for g in groups],
                 "unreadable": [{"path": str(u.path), "reason": u.reason} for u in unreadable]}
     document["warnings"] = [*warnings, *first.stats.warnings]
+    if study is not None:
+        document["study"] = dict(study)
     # Every group's flags (runs belong to one group each), with the group they were found in.
     document["sanity"] = [{**f.document(), "recipe_group": g.group.index} for g in groups for f in g.sanity]
     sanity = [f.text + (f" [recipe group {g.group.index}]" if len(groups) > 1 else "")
@@ -197,7 +200,7 @@ def build_report(paths: Sequence[str | Path], out: str | Path, overwrite: bool =
         "index.html": render_html(runs, first.tables, paper, title, [str(p) for p in paths], first.stats,
                                   first.finetune, groups=[(_group_title(g, len(groups)), g.group.runs, g.tables,
                                                            g.stats, g.finetune) for g in groups],
-                                  warnings=warnings, sanity=sanity,
+                                  warnings=warnings, sanity=sanity, study=study,
                                   unreadable=[(str(u.path), u.reason) for u in unreadable],
                                   run_groups={str(r.path): group_of[id(r)] for r in runs}),
         "report.json": json.dumps(_json_safe(document), indent=2, default=str, allow_nan=False) + "\n",

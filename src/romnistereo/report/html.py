@@ -20,6 +20,7 @@ import math
 from collections.abc import Mapping, Sequence
 from datetime import datetime
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -742,9 +743,31 @@ def _overlay_html(runs: Sequence[RunRecord]) -> str:
               "plot). Hover a line for its run.</p>")
 
 
-def _status_html(runs: Sequence[RunRecord], unreadable: Sequence[tuple[str, str]]) -> str:
-    """The study's status from its run records: how many finished, failed, are unfinished (or untested), whether
-    the study is complete, and the runs that are not finished with why (folded)."""
+def _study_html(study: Mapping[str, Any]) -> str:
+    """A study's cells (``romni-study report``): the totals per state and the cells not finished (folded)."""
+    totals = {str(k): int(v) for k, v in dict(study.get("totals") or {}).items() if v}
+    cells = list(study.get("cells") or [])
+    line = (f'<strong>Study</strong> {_e(study.get("title", ""))}: {len(cells)} cells, '
+            + ", ".join(f'<span class="status-{_e(k)}" data-cell-count="{_e(k)}">{n} {_e(k)}</span>'
+                        for k, n in totals.items())
+            + (" &mdash; complete." if study.get("complete") else " &mdash; not complete."))
+    out = [f"<p>{line}</p>"]
+    pending = [c for c in cells if c.get("state") != FINISHED]
+    if pending:
+        items = "".join(f'<li><span class="status-{_e(c["state"])}">{_e(c["state"])}</span>: '
+                        + _e(" ".join(f"{k}={v}" for k, v in dict(c.get("cell") or {}).items()))
+                        + f' <span class="small">{_e(c.get("run_dir") or "no run yet")}'
+                        + (f': {_e(c["detail"])}' if c.get("detail") else "") + "</span></li>" for c in pending)
+        out.append(f'<details class="fold" data-fold="cells"><summary>{len(pending)} cells not finished: which and '
+                   f'why</summary><ul class="small">{items}</ul></details>')
+    return "".join(out)
+
+
+def _status_html(runs: Sequence[RunRecord], unreadable: Sequence[tuple[str, str]],
+                 study: Mapping[str, Any] | None = None) -> str:
+    """The study's status: its cells when ``study`` gives them (``romni-study report``), then from the run records
+    how many finished, failed, are unfinished (or untested), whether that is complete, and the runs that are not
+    finished with why (folded)."""
     counts: dict[str, int] = {}
     for run in runs:
         counts[run.status] = counts.get(run.status, 0) + 1
@@ -758,7 +781,10 @@ def _status_html(runs: Sequence[RunRecord], unreadable: Sequence[tuple[str, str]
     line = (f'<strong>Status:</strong> <span class="status-finished" data-count="{FINISHED}">{finished} of '
             f'{len(runs)} runs finished</span>' + (", " + ", ".join(rest) if rest else "")
             + (" &mdash; complete." if complete else " &mdash; not complete."))
-    out = [f'<section id="status" data-box="status" data-complete="{str(complete).lower()}"><p>{line}</p>']
+    if study is not None:
+        complete = complete and bool(study.get("complete"))
+    out = [f'<section id="status" data-box="status" data-complete="{str(complete).lower()}">',
+           _study_html(study) if study is not None else "", f"<p>{line}</p>"]
     pending = [r for r in runs if not r.finished]
     if pending:
         items = "".join(f'<li><span class="status-{_e(r.status)}">{_e(r.status)}</span>: {_e(r.label)} '
@@ -914,13 +940,15 @@ def render_html(runs: Sequence[RunRecord], tables: Sequence[Table], paper: Mappi
                 groups: Sequence[tuple[str, Sequence[RunRecord], Sequence[Table], AblationStats | None,
                                        Mapping[int, Mapping[str, Mapping[str, FinetuneEffect]]] | None]] = (),
                 warnings: Sequence[str] = (), unreadable: Sequence[tuple[str, str]] = (),
-                run_groups: Mapping[str, int] | None = None, sanity: Sequence[str] = ()) -> str:
+                run_groups: Mapping[str, int] | None = None, sanity: Sequence[str] = (),
+                study: Mapping[str, Any] | None = None) -> str:
     """The dashboard as one HTML document.
 
     ``groups``: (title, runs, tables, stats, finetune) per recipe group; with more than one, each gets its own
     section (``<section data-group>``) and ``tables`` / ``stats`` / ``finetune`` are unused. ``warnings``: the
     report's own; ``unreadable``: (folder, why); ``run_groups``: run folder -> its group's number; ``sanity``: the
-    runs and rows not better than the constant predictor.
+    runs and rows not better than the constant predictor; ``study``: the cells of a study (``romni-study report``:
+    title, totals, complete, cells with state, run_dir and detail).
     """
     several = len(groups) > 1
     all_tables = [t for g in groups for t in g[2]] if several else list(tables)
@@ -932,7 +960,7 @@ def render_html(runs: Sequence[RunRecord], tables: Sequence[Table], paper: Mappi
              '<meta name="viewport" content="width=device-width, initial-scale=1">', f"<title>{_e(title)}</title>",
              f"<style>{_CSS}</style>", f"<script>{_SCRIPT}</script>", "</head>",
              f'<body data-runs="{len(runs)}" data-groups="{max(1, len(groups))}">', f"<h1>{_e(title)}</h1>",
-             _status_html(runs, unreadable), _verdicts_html(verdict_groups),
+             _status_html(runs, unreadable, study), _verdicts_html(verdict_groups),
              f'<p class="small">Generated {datetime.now():%Y-%m-%d %H:%M} from {_e(", ".join(inputs))}.</p>']
     if found or sanity:
         parts.append('<h2>Warnings</h2><div id="warnings">'

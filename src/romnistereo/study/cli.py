@@ -4,6 +4,7 @@
   romni-study resume sweeps/ablation.yaml profile=synthetic [--dry-run]
   romni-study extend sweeps/ablation.yaml profile=synthetic --add seed=3,4 [--dry-run]
   romni-study extend sweeps/ablation.yaml profile=synthetic --until-resolved --max-seeds 8
+  romni-study report sweeps/ablation.yaml profile=synthetic --out report/
 
 Exit status: 0 when the study is complete (status) or the launch succeeded (resume, extend), 1 when cells are
 left unfinished or a launched job failed, 2 for bad input (a file, an override), named in one line.
@@ -115,6 +116,25 @@ def cmd_extend(args: argparse.Namespace) -> int:
                                                                      extra={"added": list(args.add)}))
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from romnistereo.report.cli import ReportError, build_report
+
+    study = _one(args.target, args.overrides)
+    status = study_status(study, _search(args.target))
+    folders = [a.path for c in status.cells for a in c.attempts]
+    if not folders:
+        raise StudyError(f"study {study.title} has no runs yet: nothing to report")
+    doc = status_document(status)
+    summary = {"title": study.title, "name": study.name, "totals": doc["totals"], "complete": doc["complete"],
+               "cells": doc["cells"]}
+    try:
+        report = build_report(folders, args.out, overwrite=args.overwrite, study=summary)
+    except ReportError as err:
+        raise StudyError(str(err)) from err
+    print(f"study {study.title}: {len(status.cells)} cells; report: {report.html} (and report.json, report.md)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="romni-study", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
@@ -144,6 +164,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --until-resolved: DATASET/METRIC of the verdict (default: the first test set's MAE)")
     p.add_argument("--dry-run", action="store_true", help="print the plan and the command, launch nothing")
     p.set_defaults(func=cmd_extend)
+    p = sub.add_parser("report", help="romni-report of the study's runs, its cells' states on the first screen")
+    target(p)
+    p.add_argument("--out", required=True, type=Path, help="folder to write the report into")
+    p.add_argument("--overwrite", action="store_true", help="replace the report files in a non-empty --out")
+    p.set_defaults(func=cmd_report)
     return parser
 
 
