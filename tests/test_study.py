@@ -339,7 +339,7 @@ def test_until_resolved_stops_at_max_seeds_and_keeps_its_plan(runs: Path, capsys
     _ablation_runs(runs, {"zero_context": [5.3, 5.0, 5.6], "full": [5.0, 5.4, 5.2]})
     args = [*FIXED, "variant=zero_context,full", "seed=0,1,2"]
     assert until_resolved(study_from_config(SWEEPS, "ablation", args), max_seeds=3) == 0
-    assert "--max-seeds 3 reached: zero_context stay unresolved" in capsys.readouterr().out
+    assert "--max-seeds 3 reached; still unresolved: zero_context" in capsys.readouterr().out
     study = study_from_config(SWEEPS, "ablation", args)
     assert study.until_resolved["looks"] == 1 and len(study.until_resolved["history"]) == 1
     # asked again without new seeds: the look stands, no second look spends alpha again

@@ -192,7 +192,7 @@ def until_resolved(study: Study, max_seeds: int, per_round: int = 2, metric: str
             print("every comparison is resolved; no seeds added")
             return _finish(study, plan, dry_run)
         if done + 1 >= looks or seeds_full >= max_seeds:
-            print(f"--max-seeds {max_seeds} reached: {', '.join(still)} stay unresolved")
+            print(f"--max-seeds {max_seeds} reached; still unresolved: {', '.join(still)}")
             return _finish(study, plan, dry_run)
         start = max(int(c.values[SEED]) for c in status.cells) + 1
         count = min(per_round, max_seeds - seeds_full)
