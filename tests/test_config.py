@@ -64,6 +64,24 @@ def test_experiments_follow_the_paper() -> None:
     assert pre.module.lr == 5e-4 and pre.module.weight_decay == 1e-5 and pre.trainer.gradient_clip_val == 1.0
 
 
+# The keys conf/profile/synthetic.yaml sets from measurement (BENCHMARKS.md, "Synthetic ablation budget").
+_PROFILE_KEYS = ("data.scale", "data.equirect_size", "data.num_invdepth", "model.iters", "model.recompute",
+                 "model.encoder_centred_init", "module.lr", "module.schedule_steps", "module.pct_start")
+
+
+@pytest.mark.parametrize("stage", ["pretrain", "finetune"])
+def test_synthetic_experiments_train_with_the_profile_choices(stage: str) -> None:
+    """The README's quick chain trains at the profile's size and with its rate, warm-up and init, only shorter."""
+    from omegaconf import OmegaConf
+
+    quick = compose_train(f"experiment=synthetic_{stage}")
+    profile = compose_train("profile=synthetic", f"stage={stage}")
+    for key in _PROFILE_KEYS:
+        assert OmegaConf.select(quick, key) == OmegaConf.select(profile, key), key
+    assert list(quick.data.train_sets) == list(profile.data.train_sets) and quick.stage == stage
+    assert 0 < quick.trainer.max_steps <= profile.trainer.max_steps and quick.trainer.max_epochs == -1
+
+
 def test_datamodule_instantiates_from_config(tmp_path: Path) -> None:
     cfg = compose_train("data=sunny", f"paths.data_root={tmp_path}")
     dm = instantiate(cfg.data)
