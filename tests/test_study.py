@@ -362,3 +362,24 @@ def test_study_report_leads_with_the_cells(runs: Path, tmp_path: Path) -> None:
     doc = json.loads((tmp_path / "report" / "report.json").read_text())
     assert doc["study"]["totals"]["killed"] == 2 and not doc["study"]["complete"]
     assert len(doc["runs"]) == 5  # the study's five runs; the run of another study is not reported
+
+
+def test_a_requeued_array_task_waiting_in_the_queue_is_running(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                                               ) -> None:
+    # submitit submits a sweep as a job array: squeue lists the task as <array job id>_<task id>
+    for key, value in {"SLURM_NTASKS": "1", "SLURM_JOB_ID": "130", "SLURM_ARRAY_JOB_ID": "123",
+                       "SLURM_ARRAY_TASK_ID": "4", "SLURM_JOB_NAME": "ablation"}.items():
+        monkeypatch.setenv(key, value)
+    run = tmp_path / "run"
+    with run_lock(run):
+        pass
+    assert json.loads((run / "run.lock").read_text())["slurm_job"] == "123_4"
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "squeue").write_text("#!/bin/sh\necho '123_4|PENDING|1|'\n")
+    (bin_dir / "squeue").chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
+    activity = run_activity(run)
+    assert activity.running and activity.queued == "slurm job 123_4 PENDING"
+    (bin_dir / "squeue").write_text("#!/bin/sh\necho '123_4|COMPLETED|1|'\n")
+    assert not run_activity(run).running

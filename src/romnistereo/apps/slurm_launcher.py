@@ -14,7 +14,6 @@ Job states come from ``squeue`` (it keeps finished jobs for the cluster's MinJob
 from __future__ import annotations
 
 import logging
-import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -25,36 +24,15 @@ from hydra.core.singleton import Singleton
 from hydra.core.utils import JobReturn, filter_overrides
 from hydra_plugins.hydra_submitit_launcher.config import BaseQueueConf
 from hydra_plugins.hydra_submitit_launcher.submitit_launcher import SlurmLauncher as _PluginSlurmLauncher
+
+from romnistereo.training.slurm import ACTIVE_STATES, squeue_states
 from omegaconf import OmegaConf, open_dict
 
 log = logging.getLogger(__name__)
 
-# squeue states of a job that may still produce a result (requeued jobs pass through PENDING/REQUEUED).
-ACTIVE_STATES = frozenset({"PENDING", "CONFIGURING", "RUNNING", "COMPLETING", "REQUEUED", "REQUEUE_FED",
-                           "REQUEUE_HOLD", "RESIZING", "SUSPENDED", "SIGNALING", "STAGE_OUT", "STOPPED",
-                           "PREEMPTED", "RESV_DEL_HOLD", "SPECIAL_EXIT"})
 # Seconds a job may be gone or finished without a result file before it counts as ended without one (a result
 # can land on a shared file system a little after the job's end).
 RESULT_GRACE_S = 20.0
-
-
-def squeue_states(job_ids: Sequence[str]) -> dict[str, tuple[str, int]]:
-    """``{job id: (state, restart count)}`` for the jobs ``squeue`` still knows (``<array id>_<task>`` for array
-    tasks); empty when ``squeue`` fails."""
-    if not job_ids:
-        return {}
-    cmd = ["squeue", "--noheader", "--array", "--states=all", "--jobs", ",".join(sorted(set(job_ids))),
-           "--Format=JobArrayID:|,State:|,RestartCnt:|"]
-    try:
-        out = subprocess.run(cmd, capture_output=True, text=True, timeout=60).stdout
-    except (OSError, subprocess.SubprocessError):
-        return {}
-    states: dict[str, tuple[str, int]] = {}
-    for line in out.splitlines():
-        fields = [f.strip() for f in line.split("|")]
-        if len(fields) >= 3 and fields[0]:
-            states[fields[0]] = (fields[1], int(fields[2]) if fields[2].isdigit() else 0)
-    return states
 
 
 def _last_error_line(path: Path) -> str:

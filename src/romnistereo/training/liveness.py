@@ -12,9 +12,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
-import shutil
 import socket
-import subprocess
 import time
 import traceback
 from collections.abc import Iterator
@@ -24,14 +22,10 @@ from pathlib import Path
 from typing import IO
 
 from romnistereo.atomic import write_text
+from romnistereo.training.slurm import ACTIVE_STATES, slurm_job_id, squeue_states
 
 LOCK_FILE = "run.lock"
 ERROR_LOG = "error.log"
-
-#: squeue states of a job that will still run (or is running) this run.
-_ALIVE_STATES = frozenset({"PENDING", "RUNNING", "CONFIGURING", "COMPLETING", "REQUEUED", "REQUEUE_HOLD",
-                           "REQUEUE_FED", "RESIZING", "SUSPENDED", "STAGE_OUT", "SIGNALING"})
-
 
 class RunLockedError(RuntimeError):
     """The run is being trained by another process (it holds the run's lock)."""
@@ -56,7 +50,7 @@ def run_lock(run_dir: Path) -> Iterator[None]:
         handle.seek(0)
         handle.truncate()
         handle.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(),
-                                 "slurm_job": os.environ.get("SLURM_JOB_ID")}))
+                                 "slurm_job": slurm_job_id()}))
         handle.flush()
         yield
     finally:
@@ -95,22 +89,10 @@ def run_activity(run_dir: Path) -> Activity:
     started = info.get("started")
     started = float(started) if isinstance(started, (int, float)) else path.stat().st_mtime
     job = info.get("slurm_job")
-    state = _slurm_state(str(job)) if job else None
-    if state in _ALIVE_STATES:
-        return Activity(True, started, f"slurm job {job} {state}")
+    state = squeue_states([str(job)]).get(str(job), ("",))[0].split() if job else []
+    if state and state[0] in ACTIVE_STATES:
+        return Activity(True, started, f"slurm job {job} {state[0]}")
     return Activity(False, started)
-
-
-def _slurm_state(job: str) -> str | None:
-    squeue = shutil.which("squeue")
-    if squeue is None:
-        return None
-    try:
-        out = subprocess.run([squeue, "-h", "-j", job, "-o", "%T"], capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    lines = out.stdout.split()
-    return lines[0].strip() if out.returncode == 0 and lines else None
 
 
 def record_failure(run_dir: Path, error: BaseException) -> Path:
