@@ -15,10 +15,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from romnistereo.study.launch import extension_cells, launch, resume_plan
+from romnistereo.study.launch import extension_cells, launch, new_cells_plan, resume_plan
 from romnistereo.study.spec import Study, StudyError, parse_target, study_from_config
 from romnistereo.study.status import StudyStatus, status_document, status_table, studies_in, study_status
 
@@ -65,7 +65,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0 if all(s.complete for s in statuses) else 1
 
 
-def _launch_and_report(status: StudyStatus, plan_lines: list[str], run: callable) -> int:  # type: ignore[valid-type]
+def _launch_and_report(status: StudyStatus, plan_lines: list[str], run: Callable[[], int]) -> int:
     for line in plan_lines:
         print(line)
     from romnistereo.study.rounds import verdict_lines
@@ -99,13 +99,13 @@ def cmd_extend(args: argparse.Namespace) -> int:
                               dry_run=args.dry_run, search=_search(args.target))
     if not args.add:
         raise StudyError("extend needs --add KEY=VALUES (e.g. --add seed=3,4) or --until-resolved --max-seeds K")
+    # The runs' own cells first, so that a cell with a run is never taken for a new one.
     status = study_status(study, _search(args.target))
     new = study.add_cells(extension_cells(study, args.add))
     if not new:
         print(f"study {study.title} has every cell of {' '.join(args.add)} already; nothing launched")
         return 0
-    status = study_status(study, _search(args.target))
-    plan = resume_plan(status, only=new)
+    plan = new_cells_plan(study, new)
     hydra = study.hydra or status.hydra
     if args.dry_run:
         for line in plan.lines():

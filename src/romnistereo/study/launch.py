@@ -24,7 +24,16 @@ import yaml
 
 from romnistereo.atomic import write_text
 from romnistereo.report.collect import FAILED
-from romnistereo.study.spec import Cell, Study, StudyError, compose_sweep, config_value, key_of, parse_overrides
+from romnistereo.study.spec import (
+    Cell,
+    Study,
+    StudyError,
+    compose_sweep,
+    config_value,
+    key_of,
+    override_values,
+    parse_overrides,
+)
 from romnistereo.study.status import KILLED, MISSING, StudyStatus
 
 
@@ -69,6 +78,16 @@ def resume_plan(status: StudyStatus, only: Sequence[Cell] | None = None) -> Plan
     return plan
 
 
+def new_cells_plan(study: Study, cells: Sequence[Cell]) -> Plan:
+    """The jobs of cells just added to ``study`` (:meth:`Study.add_cells` after :func:`study_status`: none has a
+    run yet), each in a new folder."""
+    plan = Plan()
+    for cell in cells:
+        plan.jobs.append(study.cell_overrides(cell))
+        plan.started.append((cell, "no run yet", None))
+    return plan
+
+
 def extension_cells(study: Study, overrides: Sequence[str]) -> list[Cell]:
     """The cells that ``key=v1,v2`` overrides add: each given value with every combination of the other keys'
     values the study has (``seed=3,4``: seeds 3 and 4 of every variant). A key not swept yet becomes a swept key
@@ -82,8 +101,7 @@ def extension_cells(study: Study, overrides: Sequence[str]) -> list[Cell]:
         if override.is_hydra_override() or override.get_key_element() != key_of(override):
             raise StudyError(f"--add {override.input_line}: extend adds values of task keys (seed=3,4, "
                              "variant=full, model.base_channel=8), not Hydra settings or +/~ keys")
-        added[key_of(override)] = tuple(override.sweep_string_iterator()) if override.is_sweep_override() \
-            else (override.get_value_element_as_str(),)
+        added[key_of(override)] = override_values(override)
     if not added:
         raise StudyError("extend needs values to add, e.g. --add seed=3,4 (or --until-resolved)")
     new_keys = [k for k in added if k not in study.keys]

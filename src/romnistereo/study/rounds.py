@@ -16,13 +16,12 @@ import os
 import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from romnistereo.report.collect import FINISHED, METRICS_FILE, RUN_CONFIG, RunRecord
 from romnistereo.report.planning import ALPHA, SeedsNeeded, planned_looks, seeds_needed, sequential_look
 from romnistereo.report.stats import FULL, welch_interval
-from romnistereo.study.launch import launch, resume_plan
+from romnistereo.study.launch import launch, new_cells_plan
 from romnistereo.study.spec import Study, StudyError
 from romnistereo.study.status import StudyStatus, status_table, study_status
 
@@ -159,7 +158,7 @@ def until_resolved(study: Study, max_seeds: int, per_round: int = 2, metric: str
         raise StudyError(f"--until-resolved compares variants over seeds; study {study.title} also sweeps "
                          f"{', '.join(others)} (one study per value of it)")
     while True:
-        status = study_status(study, [Path(p) for p in search] if search else None)
+        status = study_status(study, search)
         unfinished = [c for c in status.cells if c.state != FINISHED]
         if unfinished:
             raise StudyError(f"{len(unfinished)} cell(s) of study {study.title} are not finished "
@@ -198,9 +197,7 @@ def until_resolved(study: Study, max_seeds: int, per_round: int = 2, metric: str
         count = min(per_round, max_seeds - seeds_full)
         new_seeds = [str(s) for s in range(start, start + count)]
         cells = [tuple((k, {VARIANT: v, SEED: s}[k]) for k in study.keys) for v in [*still, FULL] for s in new_seeds]
-        added = study.add_cells(cells)
-        status = study_status(study, [Path(p) for p in search] if search else None)
-        jobs = resume_plan(status, only=added)
+        jobs = new_cells_plan(study, study.add_cells(cells))
         print(f"round {done + 1}: seeds {', '.join(new_seeds)} for {', '.join([*still, FULL])} "
               f"({len(jobs.jobs)} runs)")
         for line in jobs.lines():

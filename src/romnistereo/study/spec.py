@@ -62,6 +62,13 @@ def key_of(override: Override) -> str:
     return str(override.key_or_group)
 
 
+def override_values(override: Override) -> tuple[str, ...]:
+    """The values an override sets: each of a sweep's (``seed=0,1,2``), or its one value."""
+    if override.is_sweep_override():
+        return tuple(override.sweep_string_iterator())
+    return (override.get_value_element_as_str(),)
+
+
 def normalized(override: Override) -> str:
     """The override as Hydra writes it into a job's ``overrides.yaml`` (``data.augment=False``)."""
     return f"{override.get_key_element()}={override.get_value_element_as_str()}"
@@ -90,17 +97,14 @@ def split_overrides(overrides: Sequence[str], params: Mapping[str, Any] | None =
     swept: dict[str, tuple[str, ...]] = {}
     for key, value in (params or {}).items():
         (override,) = parse_overrides([f"{key}={value}"])
-        swept[key_of(override)] = tuple(override.sweep_string_iterator()) if override.is_sweep_override() \
-            else (override.get_value_element_as_str(),)
+        swept[key_of(override)] = override_values(override)
     for override in parse_overrides(overrides):
         key = key_of(override)
         if override.is_hydra_override():
             if not key.startswith(NOT_RELAUNCHED):
                 hydra.append(override.input_line or normalized(override))
-        elif override.is_sweep_override():
-            swept[key] = tuple(override.sweep_string_iterator())
-        elif key in swept:
-            swept[key] = (override.get_value_element_as_str(),)
+        elif override.is_sweep_override() or key in swept:
+            swept[key] = override_values(override)
         else:
             fixed.append(override.input_line or normalized(override))
     return Launch(tuple(fixed), tuple(swept.items()), tuple(hydra))
@@ -181,7 +185,8 @@ class Study:
 
     def add_cells(self, cells: Iterable[Cell]) -> list[Cell]:
         """Add cells not yet in the study (each once); return the new ones."""
-        new = [c for c in dict.fromkeys(cells) if c not in set(self.cells)]
+        existing = set(self.cells)
+        new = [c for c in dict.fromkeys(cells) if c not in existing]
         self.cells.extend(new)
         return new
 
@@ -235,7 +240,8 @@ def runs_dir_of(cfg: DictConfig) -> Path:
 
 def study_from_config(config_dir: str | os.PathLike, config_name: str, overrides: Sequence[str]) -> Study:
     """The study of ``romni-train -m --config-dir DIR --config-name NAME OVERRIDES``: the file's swept product,
-    with the record's extensions; the launches found under its runs folder are added by :func:`attach_runs`."""
+    with the record's extensions (the runs found under its runs folder add theirs in
+    :func:`romnistereo.study.status.study_status`)."""
     folder = Path(config_dir).expanduser().resolve()
     if not (folder / f"{config_name}.yaml").is_file():
         raise StudyError(f"{folder / config_name}.yaml: no such sweep config")
