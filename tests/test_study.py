@@ -286,6 +286,20 @@ def test_a_sweep_with_a_failed_and_a_killed_job_is_resumed_then_extended(tiny_da
     assert after["full", "1"]["run_dir"] != cells["full", "1"]["run_dir"]
     config = yaml.safe_load((Path(after["interleaving", "1"]["run_dir"]) / "config.yaml").read_text())
     assert [r["how"] for r in config["resumes"]] == ["resume"] and config["resumes"][0]["step"] == 3
+    # the resumed cell ends where the same cell never stopped ends: the same weights and test metrics
+    alone = runs.parent / "alone"
+    never = subprocess.run([*romni_train(), "-m", "--config-dir", str(SWEEPS), "--config-name", "ablation", *fixed,
+                            "variant=interleaving", "seed=1"], cwd=REPO, capture_output=True, text=True,
+                           env={**env, "ROMNI_RUNS_DIR": str(alone)}, timeout=300)
+    assert never.returncode == 0, never.stderr[-3000:]
+    (reference,) = alone.glob("ablation/multirun/*/0")
+    resumed_dir = Path(after["interleaving", "1"]["run_dir"])
+    ours = torch.load(resumed_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    theirs = torch.load(reference / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert ours["global_step"] == theirs["global_step"]
+    assert all(torch.equal(ours["state_dict"][k], v) for k, v in theirs["state_dict"].items())
+    assert json.loads((resumed_dir / "metrics.json").read_text()) == \
+        json.loads((reference / "metrics.json").read_text())
 
     again = study("resume", *study_args)
     assert again.returncode == 0 and "4 finished; nothing launched" in again.stdout
