@@ -126,26 +126,31 @@ def _slurm_env(env: dict[str, str], tmp_path: Path, restarts: int) -> dict[str, 
     return out
 
 
-@pytest.mark.parametrize(("signal_at", "where"), [(5, "mid-epoch"), (7, "on an epoch's last batch")])
+# A run bounded by trainer.max_steps is one Lightning always restarts (iteration-based training): saved after an
+# epoch's last batch, it must go on with the next epoch, not with one more batch of the finished one.
+@pytest.mark.parametrize(("signal_at", "where", "bound"), [
+    (5, "mid-epoch", []), (7, "on an epoch's last batch", []),
+    (7, "on an epoch's last batch of a run bounded by its steps", [f"trainer.max_steps={STEPS}"]),
+])
 def test_a_requeued_run_ends_with_the_unpreempted_weights(tiny_dataset: Callable[..., Path], tmp_path: Path,
-                                                           signal_at: int, where: str) -> None:
+                                                           signal_at: int, where: str, bound: list[str]) -> None:
     root = tiny_dataset(frames=12, test=2).parent
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(HELPERS), os.environ.get("PYTHONPATH")]))}
     env.pop("HYDRA_FULL_ERROR", None)
     whole = tmp_path / "whole"
-    assert _run(_command(root, whole), env).returncode == 0
+    assert _run(_command(root, whole, *bound), env).returncode == 0
 
     run_dir = tmp_path / "requeued"
     signal = ["+callbacks.signal._target_=faults.SignalOnce", f"+callbacks.signal.step={signal_at}",
               f"+callbacks.signal.marker={tmp_path / 'signalled'}"]
-    first = _run(_command(root, run_dir, *signal), _slurm_env(env, tmp_path, 0))
+    first = _run(_command(root, run_dir, *bound, *signal), _slurm_env(env, tmp_path, 0))
     assert first.returncode == 0, first.stderr[-3000:]  # requeued: the job ends without a result
     assert (tmp_path / "requeued.txt").read_text().split() == ["requeue", "4343"]
     saved = torch.load(run_dir / "checkpoints" / "requeue.ckpt", map_location="cpu", weights_only=True)
     assert saved["global_step"] == signal_at + 1  # the signalled step finished, then the save
     assert not (run_dir / "metrics.json").exists()
 
-    again = _run(_command(root, run_dir, *signal), _slurm_env(env, tmp_path, 1))  # the requeued job
+    again = _run(_command(root, run_dir, *bound, *signal), _slurm_env(env, tmp_path, 1))  # the requeued job
     assert again.returncode == 0, again.stderr[-3000:]
     _assert_same_training(_final(whole), _final(run_dir))
     assert _losses(run_dir) == _losses(whole), where  # each step logged, the signalled one before the save
