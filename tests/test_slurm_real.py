@@ -5,7 +5,9 @@ refused (it stops untested, without ``metrics.json``).
 
 Timing: SLURM sends ``--signal=USR1@<s>`` up to 30 s (its time-limit check period) before ``s`` seconds ahead of
 the limit, so a 2-minute job with ``signal_delay_s=30`` is signalled 60-90 s after its start. Its first attempt
-sleeps 1 s per step (``faults.SlowFirstAttempt``: longer than 90 s in all), the requeued one runs at full speed.
+sleeps 1.5 s per step (``faults.SlowFirstAttempt``: 120 s for the 80 steps, so the signal lands mid-training
+whatever the start-up takes), the requeued one runs at full speed. Where it lands varies (mid-epoch, an epoch's
+last batch, a checkpoint's step); the requeued run ends with the same weights wherever.
 """
 
 from __future__ import annotations
@@ -98,7 +100,7 @@ def test_time_limit_requeues_and_ends_with_the_unpreempted_weights(
     sweep_dir = Path(str(tier["base"])) / "preempted"
     # The default logger (wandb, offline): SLURM's SIGTERM of the requeue stops its service process.
     proc = subprocess.run(_launch(tier, sweep_dir, "seed=0", "hydra.launcher.timeout_min=2",
-                                  "hydra.launcher.signal_delay_s=30", "+callbacks.slow.seconds=1.0",
+                                  "hydra.launcher.signal_delay_s=30", "+callbacks.slow.seconds=1.5",
                                   "+callbacks.slow._target_=faults.SlowFirstAttempt"),
                           capture_output=True, text=True, timeout=480, env=tier["env"])  # type: ignore[arg-type]
     output = proc.stdout + proc.stderr
@@ -164,7 +166,7 @@ def test_a_job_that_cannot_requeue_stops_untested(tier: dict[str, object], tmp_p
     (stub / "scontrol").chmod(0o755)
     env = {**tier["env"], "PATH": f"{stub}{os.pathsep}{os.environ['PATH']}"}  # type: ignore[dict-item]
     proc = subprocess.run(_launch(tier, sweep_dir, "logger=csv", "seed=3", "hydra.launcher.timeout_min=2",
-                                  "hydra.launcher.signal_delay_s=30", "+callbacks.slow.seconds=1.0",
+                                  "hydra.launcher.signal_delay_s=30", "+callbacks.slow.seconds=1.5",
                                   "+callbacks.slow._target_=faults.SlowSteps"),
                           capture_output=True, text=True, timeout=300, env=env)
     output = proc.stdout + proc.stderr
