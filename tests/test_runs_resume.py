@@ -65,6 +65,7 @@ def _assert_same_training(a: dict, b: dict) -> None:
     assert a["lr_schedulers"] == b["lr_schedulers"]
 
 
+@pytest.mark.slow  # three whole runs, two of them killed (the slow tier: -m slow)
 def test_killed_runs_resume_to_the_uninterrupted_weights(tiny_dataset: Callable[..., Path], tmp_path: Path) -> None:
     root = tiny_dataset(frames=12, test=2).parent
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(HELPERS), os.environ.get("PYTHONPATH")]))}
