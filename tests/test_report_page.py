@@ -10,7 +10,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pytest
 
 from romnistereo.report.cli import build_report
 from romnistereo.report.collect import collect

@@ -78,7 +78,7 @@ def test_killed_runs_resume_to_the_uninterrupted_weights(tiny_dataset: Callable[
     # Killed mid-epoch (step 5 of 8; newest save: step 3), and killed just after the epoch-end save (step 8).
     for name, kill_at, saved_at in (("mid_epoch", 5, 3), ("epoch_end", 8, 8)):
         run_dir = tmp_path / name
-        kill = [f"+callbacks.kill._target_=faults.KillOnce", f"+callbacks.kill.step={kill_at}",
+        kill = ["+callbacks.kill._target_=faults.KillOnce", f"+callbacks.kill.step={kill_at}",
                 f"+callbacks.kill.marker={tmp_path / (name + '.killed')}"]
         killed = _run(_command(root, run_dir, *kill), env)
         assert killed.returncode == -9, killed.stderr[-3000:]  # a real SIGKILL of the training process

@@ -18,8 +18,25 @@ from romnistereo.apps.study_sweeper import StudySweeper, read_plan
 from romnistereo.study import cli
 from romnistereo.study.launch import extension_cells, resume_plan
 from romnistereo.study.spec import StudyError, study_from_config
-from romnistereo.study.status import FAILED, FINISHED, KILLED, MISSING, RUNNING, study_status
-from romnistereo.training.liveness import RunLockedError, last_error, record_failure, run_activity, run_lock
+from romnistereo.study.status import (
+    FAILED,
+    FINISHED,
+    KILLED,
+    MISSING,
+    PENDING,
+    RUNNING,
+    status_table,
+    study_status,
+)
+from romnistereo.training.liveness import (
+    RunLockedError,
+    hold_lock,
+    last_error,
+    lock_holder,
+    record_failure,
+    run_activity,
+    run_lock,
+)
 
 from conftest import TINY_EQUI, TINY_N, VARIANT_MODELS
 
@@ -98,7 +115,7 @@ def test_status_names_each_cells_state_and_why(runs: Path) -> None:
         "(preempted: SLURM requeued it 2 times before)"
     # 19.0 against the constant predictor's 18.0: flagged
     assert states["interleaving", "0"].not_better == ["omnithings"] and states["full", "0"].not_better == []
-    assert status.totals == {FINISHED: 2, RUNNING: 1, FAILED: 1, KILLED: 1, MISSING: 1}
+    assert status.totals == {FINISHED: 2, RUNNING: 1, PENDING: 0, FAILED: 1, KILLED: 1, MISSING: 1}
     assert not status.complete
     assert status.others == [folders["other"].resolve()]
 
@@ -143,6 +160,102 @@ def test_resume_plan_continues_killed_runs_and_restarts_failed_and_missing(runs:
                          ["variant=interleaving", "seed=2"]]
     assert [(dict(c), kept) for c, _, kept in plan.started] == [
         ({"variant": "full", "seed": "1"}, folders["full-1"].resolve()), ({"variant": "interleaving", "seed": "2"}, None)]
+
+
+def _live_launch(sweep_dir: Path, overrides: list[str], plan: Path | None = None):
+    """The lock a multirun's process holds while its jobs run (apps/launch_lock.py), as that process writes it."""
+    info = {"config_dir": str(SWEEPS), "config_name": "ablation", "overrides": overrides,
+            "params": {"variant": "interleaving,all_weighting,no_grid_embedding,zero_context,full", "seed": "0,1,2"},
+            "plan": str(plan) if plan else None}
+    return hold_lock(sweep_dir / "launch.lock", info, "busy")
+
+
+def test_a_live_launchs_jobs_not_started_yet_are_pending_and_not_resumed(runs: Path,
+                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    overrides, folders = two_variants(runs)
+    # a second launch, still running: seed 3 of full has started, seed 4 waits for a free CPU
+    live = runs / "ablation" / "multirun" / "2026-01-02_00-00-00"
+    with _live_launch(live, [*FIXED, "variant=full", "seed=3,4"]):
+        started = write_job(live / "0", "full", 3, state=RUNNING)
+        with run_lock(started):
+            status = study_status(study_from_config(SWEEPS, "ablation", overrides))
+            states = {(c.values["variant"], c.values["seed"]): c for c in status.cells}
+            assert states["full", "3"].state == RUNNING and states["full", "4"].state == PENDING
+            assert states["full", "4"].pending.startswith(f"waiting in the live launch {live.resolve()} (pid ")
+            # the first launch's cells are not the live launch's: they keep their states
+            assert states["full", "1"].state == FAILED and states["interleaving", "2"].state == MISSING
+            assert not status.complete and status.totals[PENDING] == 1
+            plan = resume_plan(status)
+            assert ["variant=full", "seed=4"] not in plan.jobs and ["variant=interleaving", "seed=2"] in plan.jobs
+            with pytest.raises(SystemExit) as exit_info:
+                cli.main(["status", str(SWEEPS / "ablation.yaml"), *overrides])
+            assert exit_info.value.code == 1
+            table = capsys.readouterr().out
+            assert "PENDING" in table and "1 pending" in table
+    # the launch ended without starting seed 4: no process holds the lock, the cell is not pending any more
+    assert lock_holder(live / "launch.lock") is None
+    after = study_status(study_from_config(SWEEPS, "ablation", overrides))
+    assert PENDING not in {c.state for c in after.cells}
+
+
+def test_a_live_resume_leaves_the_cells_of_its_plan_pending(runs: Path) -> None:
+    overrides, folders = two_variants(runs)
+    plan = runs / "plan.yaml"
+    plan.write_text(yaml.safe_dump({"jobs": [["variant=full", "seed=1"],
+                                             ["variant=full", "seed=2", f"resume={folders['full-2']}"]]}))
+    live = runs / "ablation" / "multirun" / "2026-01-02_00-00-00"
+    with _live_launch(live, [*FIXED, "hydra/sweeper=study", f"hydra.sweeper.plan={plan}"], plan):
+        status = study_status(study_from_config(SWEEPS, "ablation", overrides))
+        states = {(c.values["variant"], c.values["seed"]): c for c in status.cells}
+        assert states["full", "1"].state == PENDING and states["full", "2"].state == PENDING
+        # the failed run it starts again is named beside the launch
+        assert f"waiting in the live launch {live.resolve()} (pid {os.getpid()} on " in status_table(status)
+        assert f"earlier runs: failed {folders['full-1'].resolve()}" in status_table(status)
+        # interleaving-1 (no process holds its lock here: killed before a checkpoint) and interleaving-2 remain
+        assert resume_plan(status).jobs == [["variant=interleaving", "seed=1"], ["variant=interleaving", "seed=2"]]
+    # a launch of another study (other fixed overrides) leaves this study's cells alone
+    with _live_launch(live, ["profile=real", "variant=full", "seed=1,2"]):
+        status = study_status(study_from_config(SWEEPS, "ablation", overrides))
+        assert {(c.values["variant"], c.values["seed"]): c.state for c in status.cells}["full", "1"] == FAILED
+
+
+def test_a_multirun_holds_its_launch_lock_until_its_jobs_end(tmp_path: Path) -> None:
+    """A real Hydra multirun (joblib's worker processes, which get Hydra's callbacks pickled): each job sees the
+    launch's lock held, with what the launch runs; after the multirun no process holds it."""
+    (tmp_path / "conf").mkdir()
+    (tmp_path / "conf" / "app.yaml").write_text(yaml.safe_dump({
+        "x": 0, "seed": 0, "defaults": ["_self_", {"override hydra/launcher": "joblib"}],
+        "hydra": {"callbacks": {"launch_lock": {"_target_": "romnistereo.apps.launch_lock.LaunchLock"}},
+                  "sweep": {"dir": str(tmp_path / "sweep"), "subdir": "${hydra.job.num}"},
+                  "launcher": {"n_jobs": 2}, "sweeper": {"params": {"x": "1,2"}}}}))
+    (tmp_path / "app.py").write_text(
+        "import json, hydra\nfrom pathlib import Path\nfrom hydra.core.hydra_config import HydraConfig\n"
+        "from romnistereo.training.liveness import lock_holder\n"
+        "@hydra.main(config_path='conf', config_name='app', version_base='1.3')\n"
+        "def main(cfg):\n"
+        "    out = Path(HydraConfig.get().runtime.output_dir)\n"
+        "    (out / 'seen.json').write_text(json.dumps(lock_holder(out.parent / 'launch.lock')))\n"
+        "main()\n")
+    done = subprocess.run([sys.executable, str(tmp_path / "app.py"), "-m", "--config-dir", str(tmp_path / "conf"),
+                           "seed=7"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    seen = [json.loads((tmp_path / "sweep" / str(i) / "seen.json").read_text()) for i in (0, 1)]
+    for info in seen:
+        assert info is not None and info["config_name"] == "app" and info["overrides"] == ["seed=7"]
+        assert info["params"] == {"x": "1,2"} and info["config_dir"] == str((tmp_path / "conf").resolve())
+        assert info["pid"] != os.getpid()
+    assert lock_holder(tmp_path / "sweep" / "launch.lock") is None
+
+
+def test_every_sweep_of_the_project_holds_a_launch_lock() -> None:
+    from hydra.utils import instantiate
+
+    from romnistereo.apps.launch_lock import LaunchLock
+    from romnistereo.study.spec import compose_sweep
+
+    for name in ("ablation", "main_table_pretrain", "main_table_finetune"):
+        cfg = compose_sweep(SWEEPS, name, FIXED)
+        assert isinstance(instantiate(cfg.hydra.callbacks.launch_lock), LaunchLock), name
 
 
 def test_resume_with_nothing_left_says_so_and_launches_nothing(runs: Path, capsys: pytest.CaptureFixture[str]

@@ -12,3 +12,8 @@ job_logging:
   handlers:
     file:
       filename: ${hydra.runtime.output_dir}/${hydra.job.name}.log
+# A multirun holds <sweep dir>/launch.lock while its jobs run: romni-study tells its jobs not started yet (pending)
+# from cells nobody launched (missing).
+callbacks:
+  launch_lock:
+    _target_: romnistereo.apps.launch_lock.LaunchLock

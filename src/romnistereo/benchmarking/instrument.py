@@ -148,7 +148,6 @@ def count_stage_ops(fn: Callable[[], Any]) -> tuple[dict[str, float], dict[str, 
     """FLOPs (torch's FlopCounterMode formulas: convs, matmuls; NNPACK's convs too) and bytes moved (every aten
     op's distinct input and output tensors, once each: what eager execution reads and writes) per stage, of one
     run of ``fn``. An op counts toward every stage whose range it is in. Slow: every op goes through Python."""
-    import torch
     from torch.profiler import ProfilerActivity, profile, record_function
     from torch.utils._python_dispatch import TorchDispatchMode  # the one op-level hook torch has
     from torch.utils.flop_counter import FlopCounterMode

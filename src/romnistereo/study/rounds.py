@@ -162,8 +162,9 @@ def until_resolved(study: Study, max_seeds: int, per_round: int = 2, metric: str
         unfinished = [c for c in status.cells if c.state != FINISHED]
         if unfinished:
             raise StudyError(f"{len(unfinished)} cell(s) of study {study.title} are not finished "
-                             f"({', '.join(sorted({c.state for c in unfinished}))}): romni-study resume first, "
-                             "so that every round looks at finished seeds only")
+                             f"({', '.join(sorted({c.state for c in unfinished}))}): wait for the running and "
+                             "pending ones and romni-study resume the others first, so that every round looks at "
+                             "finished seeds only")
         plan = _plan(study, status, max_seeds, per_round)
         looks, done = int(plan["looks"]), len(plan["history"])
         name, found = comparisons(status, metric or plan.get("metric"), alpha=ALPHA / looks)

@@ -4,6 +4,8 @@ A cell is ``finished`` when one of its runs has test metrics; otherwise its newe
 ``running`` (a process holds the run's lock, or its SLURM job is still queued), ``failed`` (the run raised: its
 ``error.log``, or non-finite metrics), ``killed`` (stopped without an error: SIGKILL, a preemption past the requeue
 limit, a node lost; resumable from its newest checkpoint when it has one); a cell without any run is ``missing``.
+A cell that a live launch (its process holds ``<sweep dir>/launch.lock``) will run and has not started yet is
+``pending``, whatever its earlier runs say: ``romni-study resume`` leaves it to that launch.
 """
 
 from __future__ import annotations
@@ -12,18 +14,34 @@ import math
 import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from hydra.errors import HydraException
+
+from romnistereo.apps.launch_lock import LAUNCH_LOCK
+from romnistereo.apps.study_sweeper import read_plan
 from romnistereo.report.collect import FAILED, FINISHED, UNTESTED, RunRecord, read_run, scan_run_dirs
 from romnistereo.report.stats import sanity_flags
 from romnistereo.report.tables import build_tables
-from romnistereo.study.spec import Cell, Study, StudyError, read_job_files, run_cell, study_from_config
+from romnistereo.study.spec import (
+    Cell,
+    Study,
+    StudyError,
+    identity_of,
+    key_of,
+    parse_overrides,
+    read_job_files,
+    run_cell,
+    split_overrides,
+    study_from_config,
+)
 from romnistereo.training.lineage import RUN_CONFIG, RunFolderError, checkpoint_step, newest_checkpoint
-from romnistereo.training.liveness import ERROR_LOG, last_error, run_activity
+from romnistereo.training.liveness import ERROR_LOG, last_error, lock_holder, run_activity
 
-RUNNING, KILLED, MISSING = "running", "killed", "missing"
-STATES = (FINISHED, RUNNING, FAILED, KILLED, MISSING)
+RUNNING, PENDING, KILLED, MISSING = "running", "pending", "killed", "missing"
+STATES = (FINISHED, RUNNING, PENDING, FAILED, KILLED, MISSING)
 #: A study's headline test metric (the ablation's): the first test set's MAE.
 METRIC = "MAE"
 
@@ -53,6 +71,8 @@ class CellStatus:
     run: Attempt | None = None
     #: Test sets on which the counted run is not better than the constant predictor (MAE).
     not_better: list[str] = field(default_factory=list)
+    #: For a pending cell: the live launch that will run it.
+    pending: str = ""
 
     @property
     def values(self) -> dict[str, str]:
@@ -118,6 +138,65 @@ def read_attempt(path: Path) -> Attempt:
     return Attempt(path, KILLED, detail, started, record, step=step)
 
 
+@dataclass(frozen=True)
+class LiveLaunch:
+    """A launch of the study whose process is still running its jobs."""
+
+    sweep_dir: Path
+    started: float
+    cells: tuple[Cell, ...]
+    holder: str
+
+    @property
+    def text(self) -> str:
+        return f"waiting in the live launch {self.sweep_dir} ({self.holder})"
+
+
+def _launch_cells(study: Study, info: dict[str, Any]) -> list[Cell] | None:
+    """The cells a launch's lock file says it runs, or None when the launch is not one of ``study``'s."""
+    config_dir = info.get("config_dir")
+    if info.get("config_name") != study.config_name or not config_dir or Path(config_dir) != study.config_dir:
+        return None
+    overrides = [str(o) for o in info.get("overrides") or []]
+    plan = info.get("plan")
+    try:
+        launch = split_overrides(overrides, None if plan else info.get("params") or {})
+        if any(k not in study.keys for k, _ in launch.swept) or identity_of(launch.fixed, study.keys) != \
+                study.identity:
+            return None
+        if not plan:
+            return launch.cells(study.keys, study.defaults)
+        cells = []
+        for job in read_plan(str(plan)):
+            values = {key_of(o): o.get_value_element_as_str() for o in parse_overrides(job)}
+            cells.append(tuple((k, values.get(k, study.defaults.get(k, ""))) for k in study.keys))
+        return cells
+    except (StudyError, HydraException):
+        return None
+
+
+def live_launches(study: Study, roots: Sequence[Path]) -> list[LiveLaunch]:
+    """The study's launches under ``roots`` whose process still holds ``<sweep dir>/launch.lock``."""
+    found: list[LiveLaunch] = []
+    for root in roots:
+        for dirpath, dirnames, filenames in os.walk(root):
+            if RUN_CONFIG in filenames:
+                dirnames[:] = []  # a run folder holds no launch
+                continue
+            if LAUNCH_LOCK not in filenames:
+                continue
+            info = lock_holder(Path(dirpath) / LAUNCH_LOCK)
+            cells = _launch_cells(study, info) if info is not None else None
+            if info is None or cells is None:
+                continue
+            started = info.get("started")
+            started = float(started) if isinstance(started, (int, float)) else 0.0
+            since = datetime.fromtimestamp(started).strftime("%Y-%m-%d %H:%M:%S") if started else "?"
+            holder = f"pid {info.get('pid', '?')} on {info.get('host', '?')}, since {since}"
+            found.append(LiveLaunch(Path(dirpath).resolve(), started, tuple(cells), holder))
+    return found
+
+
 def _not_better(record: RunRecord) -> list[str]:
     out = []
     for dataset, values in record.metrics.items():
@@ -151,6 +230,8 @@ def study_status(study: Study, search: Sequence[str | os.PathLike] | None = None
         attempts.setdefault(cell, []).append(attempt)
         launched.append((attempt.started, files.hydra))
     study.add_cells(sorted(attempts, key=lambda c: [v for _, v in c]))
+    live = live_launches(study, roots)
+    study.add_cells(c for launch in live for c in launch.cells)
     cells = []
     for cell in study.cells:
         found = sorted(attempts.get(cell, []), key=lambda a: a.started)
@@ -159,6 +240,12 @@ def study_status(study: Study, search: Sequence[str | os.PathLike] | None = None
         status = CellStatus(cell, counted.state if counted else MISSING, found, counted)
         if counted is not None and counted.state == FINISHED:
             status.not_better = _not_better(counted.record)
+        if status.state in (FAILED, KILLED, MISSING):
+            # A live launch that started after the cell's last run will run it (again).
+            owner = [launch for launch in live if cell in launch.cells
+                     and (counted is None or launch.started >= counted.started)]
+            if owner:
+                status.state, status.pending = PENDING, owner[-1].text
         cells.append(status)
     return StudyStatus(study, cells, others, max(launched)[1] if launched else ())
 
@@ -197,6 +284,9 @@ def row_flags(status: StudyStatus) -> list[str]:
 
 def describe(cell: CellStatus) -> str:
     """The detail column of a cell: what the counted run says, and the earlier runs kept."""
+    if cell.pending:
+        return cell.pending + ("; earlier runs: " + ", ".join(f"{a.state} {a.path}" for a in cell.attempts)
+                               if cell.attempts else "")
     if cell.run is None:
         return "no run yet"
     parts = [cell.run.detail] if cell.run.detail else []
@@ -220,7 +310,8 @@ def status_document(status: StudyStatus) -> dict[str, Any]:
         "complete": status.complete,
         "totals": status.totals,
         "cells": [{"cell": c.values, "state": c.state, "run_dir": str(c.run.path) if c.run else None,
-                   "detail": c.run.detail if c.run else "", "checkpoint_step": c.run.step if c.run else None,
+                   "detail": c.pending or (c.run.detail if c.run else ""),
+                   "checkpoint_step": c.run.step if c.run else None,
                    "log": str(c.run.log) if c.run and c.run.log else None,
                    "not_better_than_constant": c.not_better,
                    "attempts": [{"run_dir": str(a.path), "state": a.state, "detail": a.detail} for a in c.attempts]}

@@ -4,7 +4,9 @@ A training process holds an exclusive ``flock`` on ``<run>/run.lock`` while it r
 the lock when the process ends in any way (an exception, SIGKILL, a node failure on a shared file system that
 supports locks), so "the lock is held" means "a process is running this run" with no stale state to clean up. The
 file also names the SLURM job the process ran in: a requeued job waiting in the queue holds no lock but is still
-alive. A run that raised writes ``<run>/error.log`` (the traceback); a killed run writes nothing.
+alive. A run that raised writes ``<run>/error.log`` (the traceback); a killed run writes nothing. The process that
+launches a multirun holds ``<sweep dir>/launch.lock`` in the same way while its jobs run, so the jobs it has not
+started yet are told from cells nobody launched.
 """
 
 from __future__ import annotations
@@ -16,10 +18,10 @@ import socket
 import time
 import traceback
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from romnistereo.atomic import write_text
 from romnistereo.training.slurm import ACTIVE_STATES, slurm_job_id, squeue_states
@@ -32,29 +34,58 @@ class RunLockedError(RuntimeError):
 
 
 @contextmanager
-def run_lock(run_dir: Path) -> Iterator[None]:
-    """Hold ``<run>/run.lock`` for the duration of the block; the file records pid, host, start time, SLURM job.
+def hold_lock(path: Path, info: dict[str, Any], busy: str) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``path`` for the duration of the block; the file records ``info`` and the
+    holder's pid, host and start time.
 
     Raises:
-        RunLockedError: another process holds the lock (the same run started twice).
+        RunLockedError: another process holds the lock (``busy`` says what to do).
     """
-    run_dir.mkdir(parents=True, exist_ok=True)
-    path = run_dir / LOCK_FILE
+    path.parent.mkdir(parents=True, exist_ok=True)
     handle: IO[str] = path.open("a+")
     try:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise RunLockedError(f"{run_dir} is being trained by another process (it holds {path}); wait for it, or "
-                               "stop it before resuming this run") from None
+            raise RunLockedError(busy) from None
         handle.seek(0)
         handle.truncate()
-        handle.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(),
-                                 "slurm_job": slurm_job_id()}))
+        handle.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(), **info}))
         handle.flush()
         yield
     finally:
         handle.close()  # releases the lock
+
+
+def lock_holder(path: Path) -> dict[str, Any] | None:
+    """What the process holding ``path``'s lock wrote into it, or None when no process holds it (or no file)."""
+    try:
+        with path.open("r") as handle:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except BlockingIOError:
+                text = handle.read()
+            else:
+                return None
+    except OSError:
+        return None
+    try:
+        info = json.loads(text) if text.strip() else {}
+    except ValueError:
+        info = {}
+    return info if isinstance(info, dict) else {}
+
+
+def run_lock(run_dir: Path) -> AbstractContextManager[None]:
+    """Hold ``<run>/run.lock`` while the run trains; the file records pid, host, start time, SLURM job.
+
+    Raises:
+        RunLockedError: another process holds the lock (the same run started twice).
+    """
+    path = run_dir / LOCK_FILE
+    return hold_lock(path, {"slurm_job": slurm_job_id()},
+                     f"{run_dir} is being trained by another process (it holds {path}); wait for it, or stop it "
+                     "before resuming this run")
 
 
 @dataclass(frozen=True)

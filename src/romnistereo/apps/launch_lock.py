@@ -1,0 +1,60 @@
+"""The Hydra callback that marks a multirun as live: its process holds ``<sweep dir>/launch.lock`` until its jobs end.
+
+``romni-study`` reads the lock to tell a cell that a live launch has not started yet (``pending``) from a cell that
+nobody launched (``missing``), so that ``romni-study resume`` never launches a cell a second time while the sweep
+that owns it is still working through its jobs. The file names what the launch runs: its config, the overrides as
+typed, the sweep's params and, for a ``romni-study`` launch, its plan.
+"""
+
+from __future__ import annotations
+
+from contextlib import ExitStack
+from pathlib import Path
+from typing import Any
+
+from hydra.experimental.callback import Callback
+from omegaconf import DictConfig, OmegaConf
+
+from romnistereo.training.liveness import hold_lock
+
+LAUNCH_LOCK = "launch.lock"
+
+
+def launch_info(config: DictConfig) -> dict[str, Any]:
+    """What a launch's lock file records: the sweep config (folder, name), the overrides as typed, the sweeper's
+    ``params`` and ``plan``."""
+    hydra = config.hydra
+    sources = OmegaConf.to_container(OmegaConf.select(hydra, "runtime.config_sources") or [], resolve=True)
+    given = [s.get("path") for s in sources if isinstance(s, dict) and s.get("provider") == "command-line"
+             and s.get("schema") == "file"] if isinstance(sources, list) else []
+    params = OmegaConf.to_container(OmegaConf.select(hydra, "sweeper.params") or {}, resolve=False)
+    return {"config_dir": str(Path(given[0]).resolve()) if given else None,
+            "config_name": str(OmegaConf.select(hydra, "job.config_name") or ""),
+            "overrides": [str(o) for o in OmegaConf.to_container(hydra.overrides.task, resolve=False) or []],
+            "params": {str(k): str(v) for k, v in params.items()} if isinstance(params, dict) else {},
+            "plan": OmegaConf.select(hydra, "sweeper.plan", default=None)}
+
+
+class LaunchLock(Callback):
+    """Holds ``<hydra.sweep.dir>/launch.lock`` from the start of a multirun to its end (the kernel drops it when the
+    launching process ends in any other way). Pickled with Hydra's context into launcher workers without the lock."""
+
+    def __init__(self) -> None:
+        self._held: ExitStack | None = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_held": None}
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        sweep_dir = Path(str(config.hydra.sweep.dir))
+        path = sweep_dir / LAUNCH_LOCK
+        held = ExitStack()
+        held.enter_context(hold_lock(path, launch_info(config),
+                                     f"another launch is writing its jobs into {sweep_dir} (it holds {path}); set "
+                                     "hydra.sweep.dir to another folder or wait for it to end"))
+        self._held = held
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        if self._held is not None:
+            self._held.close()
+            self._held = None
