@@ -4,8 +4,12 @@ batch (the form Lightning's restart continues with the next epoch); other checkp
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 from typing import Any
 
+import torch
+
+from romnistereo.training.checkpoint_io import AtomicCheckpointIO
 from romnistereo.training.loop_state import as_batch_end
 
 
@@ -63,3 +67,14 @@ def test_other_saves_are_left_as_they_are() -> None:
         assert not as_batch_end(ckpt), name
         assert ckpt == before, name
     assert not as_batch_end({"state_dict": {}})  # weights only (init_from, an export): nothing to rewrite
+
+
+def test_the_trainers_checkpoint_reader_rewrites_an_epoch_end_save(tmp_path: Path) -> None:
+    # Lightning reads a resumed run's checkpoint through the trainer's CheckpointIO (a LightningModule subclass
+    # overriding on_load_checkpoint cannot skip it): the counters arrive rewritten, the file is left as saved.
+    path = tmp_path / "last.ckpt"
+    torch.save(_checkpoint(4, 8, 8, epoch_processed=5, last=True, stepped=40), path)
+    loaded = AtomicCheckpointIO().load_checkpoint(path)
+    assert loaded["loops"]["fit_loop"]["epoch_loop.state_dict"]["_batches_that_stepped"] == 39
+    assert loaded["loops"]["fit_loop"]["epoch_progress"]["total"]["processed"] == 4
+    assert torch.load(path, weights_only=False)["loops"]["fit_loop"]["epoch_progress"]["total"]["processed"] == 5

@@ -21,7 +21,6 @@ from romnistereo.accel import accelerate, refused_accelerations
 from romnistereo.geometry import ConfigError
 from romnistereo.metrics import OmniMVSMetrics
 from romnistereo.model.loss import sequence_loss
-from romnistereo.training.loop_state import as_batch_end
 from romnistereo.training.network import build_network
 from romnistereo.training.recipe import LR_SCALING_RULES, scaled_lr
 
@@ -254,7 +253,6 @@ class RomniStereoModule(L.LightningModule):
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         self._restored_rng = checkpoint.get("rng_states")
-        as_batch_end(checkpoint)  # before Lightning restores its loops from it
 
     def on_train_start(self) -> None:
         # Restored here, after the loaders' workers took their seeds, as they had in the run that saved. The saved
