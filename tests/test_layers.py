@@ -4,7 +4,7 @@ Layers, lowest first; a module may import its own package and anything in a lowe
 a sibling on its own layer:
 
 * the root package ``romnistereo`` (its version);
-* ``atomic``: the atomic file write every writer uses;
+* ``atomic`` | ``locks``: the atomic file write every writer uses | the ``flock`` that says a process is at work;
 * ``geometry``: cameras, rigs, sweeps;
 * ``formats``: the on-disk dataset format that the loaders and the renderer share;
 * ``data`` | ``synth``: reading datasets | rendering synthetic ones (siblings: they share files, not code);
@@ -38,7 +38,7 @@ ENVWATCH = Path(__file__).resolve().parent / "helpers" / "envwatch.py"
 #: Lowest first; names in one tuple are siblings (neither imports the other). "" is the root package.
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("",),
-    ("atomic",),
+    ("atomic", "locks"),
     ("geometry",),
     ("formats",),
     ("data", "synth"),

@@ -28,15 +28,8 @@ from romnistereo.study.status import (
     status_table,
     study_status,
 )
-from romnistereo.training.liveness import (
-    RunLockedError,
-    hold_lock,
-    last_error,
-    lock_holder,
-    record_failure,
-    run_activity,
-    run_lock,
-)
+from romnistereo.locks import hold_lock, lock_holder
+from romnistereo.training.liveness import RunLockedError, last_error, record_failure, run_activity, run_lock
 
 from conftest import TINY_EQUI, TINY_N, VARIANT_MODELS
 
@@ -230,7 +223,7 @@ def test_a_multirun_holds_its_launch_lock_until_its_jobs_end(tmp_path: Path) -> 
                   "launcher": {"n_jobs": 2}, "sweeper": {"params": {"x": "1,2"}}}}))
     (tmp_path / "app.py").write_text(
         "import json, hydra\nfrom pathlib import Path\nfrom hydra.core.hydra_config import HydraConfig\n"
-        "from romnistereo.training.liveness import lock_holder\n"
+        "from romnistereo.locks import lock_holder\n"
         "@hydra.main(config_path='conf', config_name='app', version_base='1.3')\n"
         "def main(cfg):\n"
         "    out = Path(HydraConfig.get().runtime.output_dir)\n"

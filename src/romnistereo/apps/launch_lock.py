@@ -15,7 +15,7 @@ from typing import Any
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
-from romnistereo.training.liveness import hold_lock
+from romnistereo.locks import hold_lock
 
 LAUNCH_LOCK = "launch.lock"
 

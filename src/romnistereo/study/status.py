@@ -38,7 +38,8 @@ from romnistereo.study.spec import (
     study_from_config,
 )
 from romnistereo.training.lineage import RUN_CONFIG, RunFolderError, checkpoint_step, newest_checkpoint
-from romnistereo.training.liveness import ERROR_LOG, last_error, lock_holder, run_activity
+from romnistereo.locks import lock_holder
+from romnistereo.training.liveness import ERROR_LOG, last_error, run_activity
 
 RUNNING, PENDING, KILLED, MISSING = "running", "pending", "killed", "missing"
 STATES = (FINISHED, RUNNING, PENDING, FAILED, KILLED, MISSING)

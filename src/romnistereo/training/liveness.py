@@ -13,67 +13,20 @@ from __future__ import annotations
 
 import fcntl
 import json
-import os
-import socket
-import time
 import traceback
-from collections.abc import Iterator
-from contextlib import AbstractContextManager, contextmanager
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
 
 from romnistereo.atomic import write_text
+from romnistereo.locks import LockHeldError, hold_lock
 from romnistereo.training.slurm import ACTIVE_STATES, slurm_job_id, squeue_states
 
 LOCK_FILE = "run.lock"
 ERROR_LOG = "error.log"
 
-class RunLockedError(RuntimeError):
+class RunLockedError(LockHeldError):
     """The run is being trained by another process (it holds the run's lock)."""
-
-
-@contextmanager
-def hold_lock(path: Path, info: dict[str, Any], busy: str) -> Iterator[None]:
-    """Hold an exclusive ``flock`` on ``path`` for the duration of the block; the file records ``info`` and the
-    holder's pid, host and start time.
-
-    Raises:
-        RunLockedError: another process holds the lock (``busy`` says what to do).
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle: IO[str] = path.open("a+")
-    try:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise RunLockedError(busy) from None
-        handle.seek(0)
-        handle.truncate()
-        handle.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "started": time.time(), **info}))
-        handle.flush()
-        yield
-    finally:
-        handle.close()  # releases the lock
-
-
-def lock_holder(path: Path) -> dict[str, Any] | None:
-    """What the process holding ``path``'s lock wrote into it, or None when no process holds it (or no file)."""
-    try:
-        with path.open("r") as handle:
-            try:
-                fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
-            except BlockingIOError:
-                text = handle.read()
-            else:
-                return None
-    except OSError:
-        return None
-    try:
-        info = json.loads(text) if text.strip() else {}
-    except ValueError:
-        info = {}
-    return info if isinstance(info, dict) else {}
 
 
 def run_lock(run_dir: Path) -> AbstractContextManager[None]:
@@ -85,7 +38,7 @@ def run_lock(run_dir: Path) -> AbstractContextManager[None]:
     path = run_dir / LOCK_FILE
     return hold_lock(path, {"slurm_job": slurm_job_id()},
                      f"{run_dir} is being trained by another process (it holds {path}); wait for it, or stop it "
-                     "before resuming this run")
+                     "before resuming this run", RunLockedError)
 
 
 @dataclass(frozen=True)
