@@ -185,10 +185,12 @@ def test_a_live_launchs_jobs_not_started_yet_are_pending_and_not_resumed(runs: P
             assert exit_info.value.code == 1
             table = capsys.readouterr().out
             assert "PENDING" in table and "1 pending" in table
-    # the launch ended without starting seed 4: no process holds the lock, the cell is not pending any more
+    # the launch ended (killed) without starting seed 4: no process holds the lock; the cell it never started is
+    # still one of the study's (the lock file keeps what the launch set out to run), missing, and resume starts it
     assert lock_holder(live / "launch.lock") is None
     after = study_status(study_from_config(SWEEPS, "ablation", overrides))
-    assert PENDING not in {c.state for c in after.cells}
+    assert {(c.values["variant"], c.values["seed"]): c.state for c in after.cells}["full", "4"] == MISSING
+    assert ["variant=full", "seed=4"] in resume_plan(after).jobs
 
 
 def test_a_live_resume_leaves_the_cells_of_its_plan_pending(runs: Path) -> None:
@@ -210,6 +212,36 @@ def test_a_live_resume_leaves_the_cells_of_its_plan_pending(runs: Path) -> None:
     with _live_launch(live, ["profile=real", "variant=full", "seed=1,2"]):
         status = study_status(study_from_config(SWEEPS, "ablation", overrides))
         assert {(c.values["variant"], c.values["seed"]): c.state for c in status.cells}["full", "1"] == FAILED
+
+
+def test_a_slurm_launch_whose_submitter_is_gone_is_live_while_its_jobs_are_queued(
+        runs: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    overrides, folders = two_variants(runs)
+    live = runs / "ablation" / "multirun" / "2026-01-02_00-00-00"
+    # the submitting process wrote its lock and ended (killed, or a login node's session closed); submitit left one
+    # folder per job of the array: seed 3 ran and finished, seed 4 is still in the queue
+    with _live_launch(live, [*FIXED, "variant=full", "seed=3,4", "hydra/launcher=slurm"]):
+        pass
+    assert lock_holder(live / "launch.lock") is None
+    for job in ("77_0", "77_1"):
+        (live / ".submitit" / job).mkdir(parents=True)
+    write_job(live / "0", "full", 3)
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "squeue").write_text("#!/bin/sh\necho '77_0|COMPLETED|0|'\necho '77_1|PENDING|0|'\n")
+    (bin_dir / "squeue").chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
+    status = study_status(study_from_config(SWEEPS, "ablation", overrides))
+    states = {(c.values["variant"], c.values["seed"]): c for c in status.cells}
+    assert states["full", "3"].state == FINISHED and states["full", "4"].state == PENDING
+    assert states["full", "4"].pending.startswith(f"waiting in the live launch {live.resolve()} (slurm job 77_1 "
+                                                  "still queued or running, since ")
+    assert ["variant=full", "seed=4"] not in resume_plan(status).jobs
+    # SLURM ended the job without running it (cancelled): nothing will run seed 4, which resume then launches
+    (bin_dir / "squeue").write_text("#!/bin/sh\necho '77_0|COMPLETED|0|'\necho '77_1|CANCELLED by 0|0|'\n")
+    status = study_status(study_from_config(SWEEPS, "ablation", overrides))
+    assert {(c.values["variant"], c.values["seed"]): c.state for c in status.cells}["full", "4"] == MISSING
+    assert ["variant=full", "seed=4"] in resume_plan(status).jobs
 
 
 def test_a_multirun_holds_its_launch_lock_until_its_jobs_end(tmp_path: Path) -> None:

@@ -47,16 +47,10 @@ def hold_lock(path: Path, info: dict[str, Any], busy: str,
         handle.close()  # releases the lock
 
 
-def lock_holder(path: Path) -> dict[str, Any] | None:
-    """What the process holding ``path``'s lock wrote into it, or None when no process holds it (or no file)."""
+def lock_record(path: Path) -> dict[str, Any] | None:
+    """What the last holder of ``path``'s lock wrote into it, held or not; None without a readable file."""
     try:
-        with path.open("r") as handle:
-            try:
-                fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
-            except BlockingIOError:
-                text = handle.read()
-            else:
-                return None
+        text = path.read_text()
     except OSError:
         return None
     try:
@@ -64,3 +58,19 @@ def lock_holder(path: Path) -> dict[str, Any] | None:
     except ValueError:
         info = {}
     return info if isinstance(info, dict) else {}
+
+
+def lock_holder(path: Path) -> dict[str, Any] | None:
+    """What the process holding ``path``'s lock wrote into it, or None when no process holds it (or no file)."""
+    try:
+        with path.open("r") as handle:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except BlockingIOError:
+                pass
+            else:
+                return None
+    except OSError:
+        return None
+    record = lock_record(path)
+    return {} if record is None else record

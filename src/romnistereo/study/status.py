@@ -4,8 +4,9 @@ A cell is ``finished`` when one of its runs has test metrics; otherwise its newe
 ``running`` (a process holds the run's lock, or its SLURM job is still queued), ``failed`` (the run raised: its
 ``error.log``, or non-finite metrics), ``killed`` (stopped without an error: SIGKILL, a preemption past the requeue
 limit, a node lost; resumable from its newest checkpoint when it has one); a cell without any run is ``missing``.
-A cell that a live launch (its process holds ``<sweep dir>/launch.lock``) will run and has not started yet is
-``pending``, whatever its earlier runs say: ``romni-study resume`` leaves it to that launch.
+A cell that a live launch (its process holds ``<sweep dir>/launch.lock``, or SLURM still queues one of the jobs it
+submitted) will run and has not started yet is ``pending``, whatever its earlier runs say: ``romni-study resume``
+leaves it to that launch.
 """
 
 from __future__ import annotations
@@ -38,8 +39,9 @@ from romnistereo.study.spec import (
     study_from_config,
 )
 from romnistereo.training.lineage import RUN_CONFIG, RunFolderError, checkpoint_step, newest_checkpoint
-from romnistereo.locks import lock_holder
+from romnistereo.locks import lock_holder, lock_record
 from romnistereo.training.liveness import ERROR_LOG, last_error, run_activity
+from romnistereo.training.slurm import ACTIVE_STATES, squeue_states
 
 RUNNING, PENDING, KILLED, MISSING = "running", "pending", "killed", "missing"
 STATES = (FINISHED, RUNNING, PENDING, FAILED, KILLED, MISSING)
@@ -176,26 +178,52 @@ def _launch_cells(study: Study, info: dict[str, Any]) -> list[Cell] | None:
         return None
 
 
-def live_launches(study: Study, roots: Sequence[Path]) -> list[LiveLaunch]:
-    """The study's launches under ``roots`` whose process still holds ``<sweep dir>/launch.lock``."""
-    found: list[LiveLaunch] = []
+def _active(state: tuple[str, int] | None) -> bool:
+    """Whether an ``squeue`` state (``PENDING``, ``CANCELLED by 0``, ...) is one of a job SLURM will still run."""
+    words = state[0].split() if state else []
+    return bool(words) and words[0] in ACTIVE_STATES
+
+
+#: Where Hydra's submitit launcher keeps one folder per SLURM job it submitted (named by the job's id).
+SUBMITIT = ".submitit"
+
+
+def launches(study: Study, roots: Sequence[Path]) -> tuple[list[Cell], list[LiveLaunch]]:
+    """Every cell a launch of the study under ``roots`` set out to run (from each ``<sweep dir>/launch.lock``, held
+    or not: the jobs a launch never started are cells too), and the launches that will still run jobs: their process
+    holds the lock, or (the submitting process gone) SLURM still has one of the jobs they submitted queued or
+    running."""
+    records: list[tuple[Path, dict[str, Any], bool]] = []
     for root in roots:
         for dirpath, dirnames, filenames in os.walk(root):
             if RUN_CONFIG in filenames:
                 dirnames[:] = []  # a run folder holds no launch
                 continue
-            if LAUNCH_LOCK not in filenames:
-                continue
-            info = lock_holder(Path(dirpath) / LAUNCH_LOCK)
-            cells = _launch_cells(study, info) if info is not None else None
-            if info is None or cells is None:
-                continue
-            started = info.get("started")
-            started = float(started) if isinstance(started, (int, float)) else 0.0
-            since = datetime.fromtimestamp(started).strftime("%Y-%m-%d %H:%M:%S") if started else "?"
-            holder = f"pid {info.get('pid', '?')} on {info.get('host', '?')}, since {since}"
-            found.append(LiveLaunch(Path(dirpath).resolve(), started, tuple(cells), holder))
-    return found
+            if LAUNCH_LOCK in filenames:
+                here = Path(dirpath)
+                info = lock_holder(here / LAUNCH_LOCK)
+                held = info is not None
+                records.append((here, info if held else (lock_record(here / LAUNCH_LOCK) or {}), held))
+    jobs = {here: sorted(p.name for p in (here / SUBMITIT).iterdir() if p.is_dir())
+            for here, _, held in records if not held and (here / SUBMITIT).is_dir()}
+    states = squeue_states([j for ids in jobs.values() for j in ids]) if jobs else {}
+    cells: list[Cell] = []
+    live: list[LiveLaunch] = []
+    for here, info, held in records:
+        found = _launch_cells(study, info)
+        if found is None:
+            continue
+        cells += found
+        queued = [j for j in jobs.get(here, []) if _active(states.get(j))]
+        if not held and not queued:
+            continue
+        started = info.get("started")
+        started = float(started) if isinstance(started, (int, float)) else 0.0
+        since = datetime.fromtimestamp(started).strftime("%Y-%m-%d %H:%M:%S") if started else "?"
+        holder = (f"slurm job{'s' if len(queued) > 1 else ''} {', '.join(queued)} still queued or running"
+                  if not held else f"pid {info.get('pid', '?')} on {info.get('host', '?')}")
+        live.append(LiveLaunch(here.resolve(), started, tuple(found), f"{holder}, since {since}"))
+    return cells, live
 
 
 def _not_better(record: RunRecord) -> list[str]:
@@ -231,8 +259,8 @@ def study_status(study: Study, search: Sequence[str | os.PathLike] | None = None
         attempts.setdefault(cell, []).append(attempt)
         launched.append((attempt.started, files.hydra))
     study.add_cells(sorted(attempts, key=lambda c: [v for _, v in c]))
-    live = live_launches(study, roots)
-    study.add_cells(c for launch in live for c in launch.cells)
+    launched, live = launches(study, roots)
+    study.add_cells(launched)
     cells = []
     for cell in study.cells:
         found = sorted(attempts.get(cell, []), key=lambda a: a.started)
