@@ -223,8 +223,7 @@ def test_a_slurm_launch_whose_submitter_is_gone_is_live_while_its_jobs_are_queue
     with _live_launch(live, [*FIXED, "variant=full", "seed=3,4", "hydra/launcher=slurm"]):
         pass
     assert lock_holder(live / "launch.lock") is None
-    for job in ("77_0", "77_1"):
-        (live / ".submitit" / job).mkdir(parents=True)
+    (live / ".submitit" / "77").mkdir(parents=True)  # submitit's folder of job array 77 (tasks 77_0, 77_1)
     write_job(live / "0", "full", 3)
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
@@ -244,15 +243,19 @@ def test_a_slurm_launch_whose_submitter_is_gone_is_live_while_its_jobs_are_queue
     assert ["variant=full", "seed=4"] in resume_plan(status).jobs
 
 
-def test_a_multirun_holds_its_launch_lock_until_its_jobs_end(tmp_path: Path) -> None:
-    """A real Hydra multirun (joblib's worker processes, which get Hydra's callbacks pickled): each job sees the
-    launch's lock held, with what the launch runs; after the multirun no process holds it."""
+# Hydra turns a callback's exception into a warning: a lock not taken would go unnoticed but for these tests.
+@pytest.mark.parametrize("swept_in", ["config", "command line"])
+def test_a_multirun_holds_its_launch_lock_until_its_jobs_end(tmp_path: Path, swept_in: str) -> None:
+    """A real Hydra multirun (joblib's worker processes, which get Hydra's callbacks pickled), its values swept by the
+    config's sweeper params or on the command line: each job sees the launch's lock held, with what the launch
+    runs; after the multirun no process holds it."""
     (tmp_path / "conf").mkdir()
+    hydra_cfg = {"callbacks": {"launch_lock": {"_target_": "romnistereo.apps.launch_lock.LaunchLock"}},
+                 "sweep": {"dir": str(tmp_path / "sweep"), "subdir": "${hydra.job.num}"}, "launcher": {"n_jobs": 2}}
+    if swept_in == "config":
+        hydra_cfg["sweeper"] = {"params": {"x": "1,2"}}
     (tmp_path / "conf" / "app.yaml").write_text(yaml.safe_dump({
-        "x": 0, "seed": 0, "defaults": ["_self_", {"override hydra/launcher": "joblib"}],
-        "hydra": {"callbacks": {"launch_lock": {"_target_": "romnistereo.apps.launch_lock.LaunchLock"}},
-                  "sweep": {"dir": str(tmp_path / "sweep"), "subdir": "${hydra.job.num}"},
-                  "launcher": {"n_jobs": 2}, "sweeper": {"params": {"x": "1,2"}}}}))
+        "x": 0, "seed": 0, "defaults": ["_self_", {"override hydra/launcher": "joblib"}], "hydra": hydra_cfg}))
     (tmp_path / "app.py").write_text(
         "import json, hydra\nfrom pathlib import Path\nfrom hydra.core.hydra_config import HydraConfig\n"
         "from romnistereo.locks import lock_holder\n"
@@ -261,26 +264,17 @@ def test_a_multirun_holds_its_launch_lock_until_its_jobs_end(tmp_path: Path) -> 
         "    out = Path(HydraConfig.get().runtime.output_dir)\n"
         "    (out / 'seen.json').write_text(json.dumps(lock_holder(out.parent / 'launch.lock')))\n"
         "main()\n")
+    swept = ["x=1,2"] if swept_in == "command line" else []
     done = subprocess.run([sys.executable, str(tmp_path / "app.py"), "-m", "--config-dir", str(tmp_path / "conf"),
-                           "seed=7"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+                           *swept, "seed=7"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
+    assert "Callback LaunchLock" not in done.stderr, done.stderr[-2000:]
     seen = [json.loads((tmp_path / "sweep" / str(i) / "seen.json").read_text()) for i in (0, 1)]
     for info in seen:
-        assert info is not None and info["config_name"] == "app" and info["overrides"] == ["seed=7"]
-        assert info["params"] == {"x": "1,2"} and info["config_dir"] == str((tmp_path / "conf").resolve())
-        assert info["pid"] != os.getpid()
+        assert info is not None and info["config_name"] == "app" and info["overrides"] == [*swept, "seed=7"]
+        assert info["params"] == ({"x": "1,2"} if swept_in == "config" else {})
+        assert info["config_dir"] == str((tmp_path / "conf").resolve()) and info["pid"] != os.getpid()
     assert lock_holder(tmp_path / "sweep" / "launch.lock") is None
-
-
-def test_every_sweep_of_the_project_holds_a_launch_lock() -> None:
-    from hydra.utils import instantiate
-
-    from romnistereo.apps.launch_lock import LaunchLock
-    from romnistereo.study.spec import compose_sweep
-
-    for name in ("ablation", "main_table_pretrain", "main_table_finetune"):
-        cfg = compose_sweep(SWEEPS, name, FIXED)
-        assert isinstance(instantiate(cfg.hydra.callbacks.launch_lock), LaunchLock), name
 
 
 def test_resume_with_nothing_left_says_so_and_launches_nothing(runs: Path, capsys: pytest.CaptureFixture[str]

@@ -20,17 +20,22 @@ from romnistereo.locks import hold_lock
 LAUNCH_LOCK = "launch.lock"
 
 
+def _plain(node: Any) -> Any:
+    """A config node as plain Python (a missing or empty node as it is: None, ``[]``, ``{}``)."""
+    return OmegaConf.to_container(node, resolve=False) if OmegaConf.is_config(node) else node
+
+
 def launch_info(config: DictConfig) -> dict[str, Any]:
     """What a launch's lock file records: the sweep config (folder, name), the overrides as typed, the sweeper's
     ``params`` and ``plan``."""
     hydra = config.hydra
-    sources = OmegaConf.to_container(OmegaConf.select(hydra, "runtime.config_sources") or [], resolve=True)
+    sources = _plain(OmegaConf.select(hydra, "runtime.config_sources")) or []
     given = [s.get("path") for s in sources if isinstance(s, dict) and s.get("provider") == "command-line"
-             and s.get("schema") == "file"] if isinstance(sources, list) else []
-    params = OmegaConf.to_container(OmegaConf.select(hydra, "sweeper.params") or {}, resolve=False)
+             and s.get("schema") == "file"]
+    params = _plain(OmegaConf.select(hydra, "sweeper.params")) or {}
     return {"config_dir": str(Path(given[0]).resolve()) if given else None,
             "config_name": str(OmegaConf.select(hydra, "job.config_name") or ""),
-            "overrides": [str(o) for o in OmegaConf.to_container(hydra.overrides.task, resolve=False) or []],
+            "overrides": [str(o) for o in _plain(OmegaConf.select(hydra, "overrides.task")) or []],
             "params": {str(k): str(v) for k, v in params.items()} if isinstance(params, dict) else {},
             "plan": OmegaConf.select(hydra, "sweeper.plan", default=None)}
 

@@ -214,7 +214,9 @@ def launches(study: Study, roots: Sequence[Path]) -> tuple[list[Cell], list[Live
         if found is None:
             continue
         cells += found
-        queued = [j for j in jobs.get(here, []) if _active(states.get(j))]
+        # submitit names a folder by its job's id, or by an array's id for all its tasks (<id>_<task> in squeue)
+        queued = [k for j in jobs.get(here, []) for k, state in sorted(states.items())
+                  if (k == j or k.startswith(f"{j}_")) and _active(state)]
         if not held and not queued:
             continue
         started = info.get("started")
