@@ -8,6 +8,7 @@ typed, the sweep's params and, for a ``romni-study`` launch, its plan.
 
 from __future__ import annotations
 
+import atexit
 from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
@@ -40,6 +41,19 @@ def launch_info(config: DictConfig) -> dict[str, Any]:
             "plan": OmegaConf.select(hydra, "sweeper.plan", default=None)}
 
 
+def _tidy(path: Path, created: list[Path]) -> None:
+    """Remove the lock file and the folders made for it when the launch wrote nothing else (it was refused)."""
+    folder = path.parent
+    try:
+        if [p.name for p in folder.iterdir()] != [LAUNCH_LOCK]:
+            return
+        path.unlink()
+        for d in created:  # deepest first
+            d.rmdir()
+    except OSError:
+        return
+
+
 class LaunchLock(Callback):
     """Holds ``<hydra.sweep.dir>/launch.lock`` from the start of a multirun to its end (the kernel drops it when the
     launching process ends in any other way). Pickled with Hydra's context into launcher workers without the lock."""
@@ -53,10 +67,14 @@ class LaunchLock(Callback):
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         sweep_dir = Path(str(config.hydra.sweep.dir))
         path = sweep_dir / LAUNCH_LOCK
+        created = [d for d in (sweep_dir, *sweep_dir.parents) if not d.exists()]
         held = ExitStack()
+        held.callback(_tidy, path, created)
         held.enter_context(hold_lock(path, launch_info(config),
                                      f"another launch is writing its jobs into {sweep_dir} (it holds {path}); set "
                                      "hydra.sweep.dir to another folder or wait for it to end"))
+        # Hydra calls no end hook when the sweep raises (a launcher refusing its config): let go at exit then.
+        atexit.register(held.close)
         self._held = held
 
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
