@@ -261,8 +261,8 @@ def study_status(study: Study, search: Sequence[str | os.PathLike] | None = None
         attempts.setdefault(cell, []).append(attempt)
         launched.append((attempt.started, files.hydra))
     study.add_cells(sorted(attempts, key=lambda c: [v for _, v in c]))
-    launched, live = launches(study, roots)
-    study.add_cells(launched)
+    set_out, live = launches(study, roots)
+    study.add_cells(set_out)
     cells = []
     for cell in study.cells:
         found = sorted(attempts.get(cell, []), key=lambda a: a.started)
