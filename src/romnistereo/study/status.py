@@ -23,6 +23,7 @@ from hydra.errors import HydraException
 
 from romnistereo.apps.launch_lock import LAUNCH_LOCK
 from romnistereo.apps.study_sweeper import read_plan
+from romnistereo.locks import lock_holder, lock_record
 from romnistereo.report.collect import FAILED, FINISHED, UNTESTED, RunRecord, read_run, scan_run_dirs
 from romnistereo.report.stats import sanity_flags
 from romnistereo.report.tables import build_tables
@@ -39,9 +40,8 @@ from romnistereo.study.spec import (
     study_from_config,
 )
 from romnistereo.training.lineage import RUN_CONFIG, RunFolderError, checkpoint_step, newest_checkpoint
-from romnistereo.locks import lock_holder, lock_record
 from romnistereo.training.liveness import ERROR_LOG, last_error, run_activity
-from romnistereo.training.slurm import ACTIVE_STATES, squeue_states
+from romnistereo.training.slurm import is_active, squeue_states
 
 RUNNING, PENDING, KILLED, MISSING = "running", "pending", "killed", "missing"
 STATES = (FINISHED, RUNNING, PENDING, FAILED, KILLED, MISSING)
@@ -178,12 +178,6 @@ def _launch_cells(study: Study, info: dict[str, Any]) -> list[Cell] | None:
         return None
 
 
-def _active(state: tuple[str, int] | None) -> bool:
-    """Whether an ``squeue`` state (``PENDING``, ``CANCELLED by 0``, ...) is one of a job SLURM will still run."""
-    words = state[0].split() if state else []
-    return bool(words) and words[0] in ACTIVE_STATES
-
-
 #: Where Hydra's submitit launcher keeps one folder per SLURM job it submitted (named by the job's id).
 SUBMITIT = ".submitit"
 
@@ -215,8 +209,8 @@ def launches(study: Study, roots: Sequence[Path]) -> tuple[list[Cell], list[Live
             continue
         cells += found
         # submitit names a folder by its job's id, or by an array's id for all its tasks (<id>_<task> in squeue)
-        queued = [k for j in jobs.get(here, []) for k, state in sorted(states.items())
-                  if (k == j or k.startswith(f"{j}_")) and _active(state)]
+        queued = [k for j in jobs.get(here, []) for k, (state, _) in sorted(states.items())
+                  if (k == j or k.startswith(f"{j}_")) and is_active(state)]
         if not held and not queued:
             continue
         started = info.get("started")

@@ -11,16 +11,14 @@ started yet are told from cells nobody launched.
 
 from __future__ import annotations
 
-import fcntl
-import json
 import traceback
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
 
 from romnistereo.atomic import write_text
-from romnistereo.locks import LockHeldError, hold_lock
-from romnistereo.training.slurm import ACTIVE_STATES, slurm_job_id, squeue_states
+from romnistereo.locks import LockHeldError, hold_lock, lock_holder, lock_record
+from romnistereo.training.slurm import is_active, slurm_job_id, squeue_states
 
 LOCK_FILE = "run.lock"
 ERROR_LOG = "error.log"
@@ -58,24 +56,19 @@ def run_activity(run_dir: Path) -> Activity:
     if not path.is_file():
         return Activity(False, None)
     try:
-        with path.open("r") as handle:
-            try:
-                fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
-            except BlockingIOError:
-                return Activity(True, path.stat().st_mtime)
-            text = handle.read()
+        if lock_holder(path) is not None:
+            return Activity(True, path.stat().st_mtime)
+        info = lock_record(path)
+        if info is None:
+            return Activity(False, None)
+        started = info.get("started")
+        started = float(started) if isinstance(started, (int, float)) else path.stat().st_mtime
     except OSError:
         return Activity(False, None)
-    try:
-        info = json.loads(text) if text.strip() else {}
-    except ValueError:
-        info = {}
-    started = info.get("started")
-    started = float(started) if isinstance(started, (int, float)) else path.stat().st_mtime
     job = info.get("slurm_job")
-    state = squeue_states([str(job)]).get(str(job), ("",))[0].split() if job else []
-    if state and state[0] in ACTIVE_STATES:
-        return Activity(True, started, f"slurm job {job} {state[0]}")
+    state = squeue_states([str(job)]).get(str(job), ("",))[0] if job else ""
+    if is_active(state):
+        return Activity(True, started, f"slurm job {job} {state.split()[0]}")
     return Activity(False, started)
 
 

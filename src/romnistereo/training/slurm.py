@@ -14,6 +14,12 @@ ACTIVE_STATES = frozenset({"PENDING", "CONFIGURING", "RUNNING", "COMPLETING", "R
                            "PREEMPTED", "RESV_DEL_HOLD", "SPECIAL_EXIT"})
 
 
+def is_active(state: str) -> bool:
+    """Whether an ``squeue`` state (``PENDING``, ``CANCELLED by 0``, ...) is one of a job SLURM will still run."""
+    words = state.split()
+    return bool(words) and words[0] in ACTIVE_STATES
+
+
 def slurm_job_id() -> str | None:
     """The id ``squeue`` lists this process's job under (``<array job id>_<task id>`` for an array task), or None
     outside a SLURM batch task."""
