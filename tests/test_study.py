@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+from contextlib import AbstractContextManager
 from pathlib import Path
 
 import pytest
@@ -15,6 +16,7 @@ import yaml
 from hydra.errors import HydraException
 
 from romnistereo.apps.study_sweeper import StudySweeper, read_plan
+from romnistereo.locks import hold_lock, lock_holder
 from romnistereo.study import cli
 from romnistereo.study.launch import extension_cells, resume_plan
 from romnistereo.study.spec import StudyError, study_from_config
@@ -28,7 +30,6 @@ from romnistereo.study.status import (
     status_table,
     study_status,
 )
-from romnistereo.locks import hold_lock, lock_holder
 from romnistereo.training.liveness import RunLockedError, last_error, record_failure, run_activity, run_lock
 
 from conftest import TINY_EQUI, TINY_N, VARIANT_MODELS
@@ -155,7 +156,8 @@ def test_resume_plan_continues_killed_runs_and_restarts_failed_and_missing(runs:
         ({"variant": "full", "seed": "1"}, folders["full-1"].resolve()), ({"variant": "interleaving", "seed": "2"}, None)]
 
 
-def _live_launch(sweep_dir: Path, overrides: list[str], plan: Path | None = None):
+def _live_launch(sweep_dir: Path, overrides: list[str], plan: Path | None = None
+                 ) -> AbstractContextManager[None]:
     """The lock a multirun's process holds while its jobs run (apps/launch_lock.py), as that process writes it."""
     info = {"config_dir": str(SWEEPS), "config_name": "ablation", "overrides": overrides,
             "params": {"variant": "interleaving,all_weighting,no_grid_embedding,zero_context,full", "seed": "0,1,2"},
